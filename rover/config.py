@@ -1,0 +1,186 @@
+"""The rover's configuration schema: one source of truth for YAML, validation and CLIs.
+
+Sections are validated dataclasses (see :mod:`rover.configschema`). Load with
+:func:`load_config`; unknown keys, wrong types and out-of-range values raise
+:class:`~rover.errors.ConfigError` naming the key and the file.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, Optional
+
+from rover.configschema import from_dict, load_yaml, opt, to_dict
+from rover.errors import ConfigError
+
+
+@dataclass
+class VehicleConfig:
+    id: str = opt("rover01", help="vehicle identifier, used in bundle names and uploads")
+
+
+@dataclass
+class CameraConfig:
+    backend: Literal["sim", "picamera2", "replay"] = opt("sim", help="camera driver")
+    width: int = opt(800, min=64, max=4056, help="frame width, px")
+    height: int = opt(600, min=48, max=3040, help="frame height, px")
+    fps: float = opt(10.0, min=0.5, max=120.0, help="capture rate, frames per second")
+    exposure_us: int = opt(2000, min=10, max=200000, help="fixed exposure time, microseconds")
+    analogue_gain: float = opt(2.0, min=1.0, max=16.0, help="fixed analogue gain")
+    calibration: Optional[Path] = opt(None, help="camera.yaml with K, dist, tilt_deg, height_m (picamera2)")
+    replay_bundle: Optional[Path] = opt(None, help="bundle to play back (replay backend)")
+    replay_realtime: bool = opt(True, help="replay at the recorded frame times")
+    stall_timeout_s: float = opt(2.0, min=0.1, max=60.0, help="no frame within this time = camera stall")
+    jpeg_quality: int = opt(92, min=50, max=100, help="JPEG quality of stored frames")
+
+
+@dataclass
+class SimRoadConfig:
+    seed: int = opt(7, help="seed of the virtual road")
+    length_m: float = opt(200.0, min=1.0, max=10000.0, help="length of the virtual road, m")
+    width_m: float = opt(3.0, min=0.5, max=20.0, help="width of the virtual road, m")
+    resolution_mm: float = opt(1.0, min=0.25, max=5.0, help="texture resolution, mm per pixel")
+    photos_dir: Optional[Path] = opt(None, help="folder of road photographs (default: the ones shipped in the repo)")
+    photo_mm_per_px: float = opt(1.0, min=0.2, max=5.0, help="ground size of one photograph pixel, mm")
+    longitudinal_cracks: int = opt(3, min=0, max=100, help="synthetic long longitudinal cracks")
+    crack_width_mm: tuple[float, float] = opt((1.0, 4.0), help="range of synthetic crack widths, mm")
+
+
+@dataclass
+class SimCameraConfig:
+    model: Optional[Path] = opt(None, help="camera.yaml of the simulated camera (default: built-in)")
+    tilt_deg: float = opt(30.0, min=0.0, max=70.0, help="camera tilt from straight down, toward travel")
+    height_m: float = opt(0.6, min=0.1, max=3.0, help="camera height above ground, m")
+    hfov_deg: float = opt(70.0, min=20.0, max=150.0, help="horizontal field of view")
+    noise_sigma: float = opt(2.0, min=0.0, max=50.0, help="sensor noise, DN (0-255)")
+    motion_blur: bool = opt(True, help="blur from speed x exposure")
+    exposure_drift: float = opt(0.08, min=0.0, max=0.9, help="relative amplitude of slow exposure changes")
+    shadows: bool = opt(False, help="mottled shadows (trees) over the road")
+    vibration_pitch_deg: float = opt(0.3, min=0.0, max=5.0, help="pitch vibration amplitude, degrees")
+    vibration_height_mm: float = opt(2.0, min=0.0, max=50.0, help="height vibration amplitude, mm")
+
+
+@dataclass
+class SimMotorConfig:
+    odometry_scale_bias: float = opt(0.015, min=-0.1, max=0.1, help="relative scale error of simulated odometry")
+    odometry_noise_mps: float = opt(0.005, min=0.0, max=0.5, help="speed noise of simulated odometry")
+    accel_mps2: float = opt(0.5, min=0.05, max=10.0, help="acceleration limit of the simulated vehicle")
+    lateral_wander_m: float = opt(0.01, min=0.0, max=0.5, help="slow lateral wander of the true path")
+    heading_wander_deg: float = opt(0.2, min=0.0, max=10.0, help="slow heading wander of the true path")
+
+
+@dataclass
+class SimConfig:
+    road: SimRoadConfig = field(default_factory=SimRoadConfig)
+    camera: SimCameraConfig = field(default_factory=SimCameraConfig)
+    motor: SimMotorConfig = field(default_factory=SimMotorConfig)
+    truth_dir: Optional[Path] = opt(None, help="where the simulator writes its ground truth")
+    time_scale: float = opt(1.0, min=0.1, max=100.0, help="simulated seconds per wall second (tests)")
+
+
+@dataclass
+class MotorConfig:
+    backend: Literal["serial", "sim"] = opt("sim", help="'serial' = a real controller on `port`; 'sim' = simulated controller on a pty")
+    port: str = opt("/dev/ttyAMA0", help="serial device of the motor controller")
+    baud: int = opt(115200, min=1200, max=3000000, help="serial baud rate")
+    failsafe_timeout_s: float = opt(0.3, min=0.05, max=5.0, help="controller stops motors when no valid packet arrives in this time")
+    ack_timeout_s: float = opt(0.1, min=0.01, max=2.0, help="wait for an acknowledgement")
+    retries: int = opt(3, min=0, max=20, help="retransmissions before the link counts as lost")
+    heartbeat_hz: float = opt(10.0, min=1.0, max=100.0, help="heartbeat / odometry polling rate")
+
+
+@dataclass
+class ButtonConfig:
+    backend: Literal["gpio", "mock", "none"] = opt("mock", help="'gpio' = gpiozero on a real pin; 'mock' = gpiozero MockFactory")
+    pin: int = opt(17, min=0, max=40, help="BCM pin of the start/stop button")
+    hold_s: float = opt(3.0, min=0.5, max=30.0, help="hold this long = stop now")
+    bounce_s: float = opt(0.05, min=0.0, max=1.0, help="debounce time")
+
+
+@dataclass
+class ConsoleConfig:
+    backend: Literal["serial", "sim", "none"] = opt("sim", help="'serial' = `port`; 'sim' = a pty whose path is logged")
+    port: str = opt("/dev/ttyGS0", help="serial device of the operator console")
+    baud: int = opt(115200, min=1200, max=3000000)
+
+
+@dataclass
+class OperatorConfig:
+    button: ButtonConfig = field(default_factory=ButtonConfig)
+    console: ConsoleConfig = field(default_factory=ConsoleConfig)
+
+
+@dataclass
+class PoseConfig:
+    imu: Literal["none", "sim"] = opt("none", help="heading source; 'none' = the fixed heading")
+    fixed_heading_rad: float = opt(0.0, min=-3.1416, max=3.1416, help="heading when no IMU is configured")
+
+
+@dataclass
+class RunConfig:
+    speed_mps: float = opt(0.5, min=0.05, max=3.0, help="fixed driving speed")
+    distance_m: float = opt(0.0, min=0.0, max=100000.0, help="stop after this odometry distance; 0 = until stopped")
+    out_dir: Path = opt(Path("runs"), help="folder that receives one bundle per run")
+    min_free_mb: float = opt(200.0, min=0.0, max=1e6, help="stop the run when free space falls below this")
+    max_run_mb: float = opt(0.0, min=0.0, max=1e7, help="stop the run when the bundle exceeds this size; 0 = no limit")
+    vision_queue: int = opt(8, min=1, max=1000, help="frames waiting for vision before new ones are dropped")
+    autostart: bool = opt(False, help="start a run as soon as the hardware is up")
+
+
+@dataclass
+class StitchConfig:
+    enabled: bool = opt(True, help="build the strip map during the run")
+    mm_per_px: float = opt(1.0, min=0.1, max=10.0, help="ground resolution of the bird's-eye view and strip")
+
+
+@dataclass
+class DetectConfig:
+    enabled: bool = opt(True, help="run the crack detector during the run")
+    model: Path = opt(Path("models/crack-yolov8n-seg.onnx"), help="YOLOv8-seg ONNX model")
+    confidence: float = opt(0.3, min=0.0, max=1.0, help="minimum instance confidence")
+
+
+@dataclass
+class VisionConfig:
+    enabled: bool = opt(True, help="run on-board vision (stitching, detection)")
+    stitch: StitchConfig = field(default_factory=StitchConfig)
+    detect: DetectConfig = field(default_factory=DetectConfig)
+
+
+@dataclass
+class RoverConfig:
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    motor: MotorConfig = field(default_factory=MotorConfig)
+    operator: OperatorConfig = field(default_factory=OperatorConfig)
+    pose: PoseConfig = field(default_factory=PoseConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+    vision: VisionConfig = field(default_factory=VisionConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+
+    def validate(self) -> None:
+        if self.camera.backend == "replay" and self.camera.replay_bundle is None:
+            raise ConfigError("key 'camera.replay_bundle': required when camera.backend is 'replay'")
+        if self.camera.backend == "picamera2" and self.camera.calibration is None:
+            raise ConfigError("key 'camera.calibration': required when camera.backend is 'picamera2'")
+
+
+def load_config(path: str | Path | None, overrides: dict | None = None) -> RoverConfig:
+    """Load and validate a rover config; ``None`` gives the defaults."""
+    data = load_yaml(path) if path is not None else {}
+    if data is None:
+        data = {}
+    if overrides:
+        data = _merge(data, overrides)
+    return from_dict(RoverConfig, data, source=str(path) if path else "<defaults>")
+
+
+def _merge(a: dict, b: dict) -> dict:
+    out = dict(a) if isinstance(a, dict) else {}
+    for k, v in b.items():
+        out[k] = _merge(out.get(k, {}), v) if isinstance(v, dict) else v
+    return out
+
+
+def config_to_dict(cfg: RoverConfig) -> dict:
+    return to_dict(cfg)
