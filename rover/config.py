@@ -75,7 +75,6 @@ class SimConfig:
     camera: SimCameraConfig = field(default_factory=SimCameraConfig)
     motor: SimMotorConfig = field(default_factory=SimMotorConfig)
     truth_dir: Optional[Path] = opt(None, help="where the simulator writes its ground truth")
-    time_scale: float = opt(1.0, min=0.1, max=100.0, help="simulated seconds per wall second (tests)")
 
 
 @dataclass
