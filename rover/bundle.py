@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import io
 import json
 import os
 from dataclasses import dataclass
@@ -34,25 +35,26 @@ class FrameRecord:
 
 
 def _read_csv(path: Path, required: tuple[str, ...]) -> list[dict]:
+    """Rows of a CSV log as dicts. Writers end every line with a newline, so an
+    unterminated final line is the torn tail of a killed writer and is dropped."""
     try:
-        with path.open(newline="") as fh:
-            reader = csv.DictReader(fh)
-            header = reader.fieldnames or []
-            missing = [c for c in required if c not in header]
-            if missing:
-                raise BundleError(f"{path}: missing column(s) {', '.join(missing)} (header: {','.join(header)})")
-            if list(header[: len(required)]) != list(required):
-                raise BundleError(f"{path}: columns must start with {','.join(required)}")
-            rows = []
-            for row in reader:
-                if None in row.values() and all(v is None for k, v in row.items() if k in required[1:]):
-                    # a torn last line (killed writer): ignore it
-                    continue
-                rows.append(row)
-            return rows
+        text = path.read_bytes().decode("utf-8")
     except FileNotFoundError as e:
         raise BundleError(f"{path}: missing") from e
-    except (OSError, csv.Error, UnicodeDecodeError) as e:
+    except (OSError, UnicodeDecodeError) as e:
+        raise BundleError(f"{path}: unreadable: {e}") from e
+    if text and not text.endswith("\n"):
+        text = text[: text.rfind("\n") + 1]
+    try:
+        reader = csv.DictReader(io.StringIO(text))
+        header = reader.fieldnames or []
+        missing = [c for c in required if c not in header]
+        if missing:
+            raise BundleError(f"{path}: missing column(s) {', '.join(missing)} (header: {','.join(header)})")
+        if list(header[: len(required)]) != list(required):
+            raise BundleError(f"{path}: columns must start with {','.join(required)}")
+        return list(reader)
+    except csv.Error as e:
         raise BundleError(f"{path}: unreadable: {e}") from e
 
 
@@ -79,10 +81,10 @@ class BundleReader:
         out = []
         for lineno, row in enumerate(_read_csv(p, ("index", "t_ns", "file")), start=2):
             try:
+                if not row.get("file"):
+                    raise ValueError("empty file column")
                 out.append(FrameRecord(int(row["index"]), int(row["t_ns"]), row["file"]))
             except (TypeError, ValueError) as e:
-                if _is_last_line(p, lineno):
-                    break  # torn final line of a killed writer
                 raise BundleError(f"{p}:{lineno}: bad row {row!r}") from e
         return out
 
@@ -110,8 +112,6 @@ class BundleReader:
             try:
                 rows.append((int(row["t_ns"]), float(row["speed_mps"]), float(row["distance_m"])))
             except (TypeError, ValueError) as e:
-                if _is_last_line(p, lineno):
-                    break
                 raise BundleError(f"{p}:{lineno}: bad row {row!r}") from e
         return np.array(rows, dtype=[("t_ns", "i8"), ("speed_mps", "f8"), ("distance_m", "f8")])
 
@@ -125,8 +125,6 @@ class BundleReader:
             try:
                 rows.append(tuple(int(row[c]) if c == "t_ns" else float(row[c]) for c in cols))
             except (TypeError, ValueError) as e:
-                if _is_last_line(p, lineno):
-                    break
                 raise BundleError(f"{p}:{lineno}: bad row {row!r}") from e
         return np.array(rows, dtype=[("t_ns", "i8")] + [(c, "f8") for c in cols[1:]])
 
@@ -135,15 +133,15 @@ class BundleReader:
         if not p.exists():
             return []
         out = []
-        lines = p.read_text(errors="replace").splitlines()
-        for i, line in enumerate(lines):
+        text = p.read_text(errors="replace")
+        if text and not text.endswith("\n"):
+            text = text[: text.rfind("\n") + 1]     # torn tail of a killed writer
+        for i, line in enumerate(text.splitlines()):
             if not line.strip():
                 continue
             try:
                 out.append(json.loads(line))
             except json.JSONDecodeError as e:
-                if i == len(lines) - 1:
-                    break  # torn final line
                 raise BundleError(f"{p}:{i + 1}: bad JSON line") from e
         return out
 
@@ -155,12 +153,6 @@ class BundleReader:
             return json.loads(p.read_text())
         except (OSError, json.JSONDecodeError) as e:
             raise BundleError(f"{p}: unreadable manifest: {e}") from e
-
-
-def _is_last_line(path: Path, lineno: int) -> bool:
-    with path.open("rb") as fh:
-        n = sum(1 for _ in fh)
-    return lineno >= n
 
 
 # ---- manifest ----------------------------------------------------------------
