@@ -44,6 +44,7 @@ class SimRoadConfig:
     photo_mm_per_px: float = opt(1.0, min=0.2, max=5.0, help="ground size of one photograph pixel, mm")
     longitudinal_cracks: int = opt(3, min=0, max=100, help="synthetic long longitudinal cracks")
     crack_width_mm: tuple[float, float] = opt((1.0, 4.0), help="range of synthetic crack widths, mm")
+    photo_crack_share: float = opt(0.3, min=0.0, max=1.0, help="share of photo tiles that keep their real crack (the rest are inpainted clean)")
 
 
 @dataclass
