@@ -1,0 +1,131 @@
+"""Register: each new bird's-eye frame to the previous one (step 4).
+
+SIFT keypoints and descriptors on a reduced copy of the BEV, ratio-test matching restricted
+to candidates near the odometry-predicted position (the guided search), homography by DLT
+inside RANSAC. The chain itself uses the rigid motion fitted to the RANSAC inliers: the BEV is
+already metric, and perspective terms would explode when chained over tens of metres.
+A result with too few inliers, a degenerate homography or a motion that disagrees with
+odometry is rejected (``ok = False``, with the reason); the caller then uses the prediction
+and flags the seam.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from rover.errors import VisionError
+
+
+@dataclass(frozen=True)
+class RegisterParams:
+    scale: float = 0.5                # SIFT runs on the BEV resized by this factor
+    n_features: int = 500
+    contrast_threshold: float = 0.02
+    ratio: float = 0.8                # Lowe's ratio test
+    search_radius_px: float = 40.0    # full-resolution BEV px around the predicted position
+    ransac_px: float = 2.0            # full-resolution reprojection threshold
+    min_inliers: int = 20
+    min_inlier_share: float = 0.3
+    max_disagreement_px: float = 25.0 # rigid motion vs odometry at the footprint centre
+    max_rotation_deg: float = 3.0
+
+
+@dataclass
+class Features:
+    xy: np.ndarray                    # (N, 2) full-resolution BEV px
+    desc: np.ndarray                  # (N, 128) float32
+
+
+@dataclass
+class Registration:
+    ok: bool
+    reason: str                       # "" when ok
+    H: np.ndarray | None              # homography new BEV px -> previous BEV px (RANSAC/DLT)
+    rigid: np.ndarray | None          # 3x3 rigid motion new -> previous fitted to the inliers
+    inliers: int
+    matches: int
+    src: np.ndarray | None = None     # inlier points in the new frame
+    dst: np.ndarray | None = None     # and in the previous frame
+
+
+class Registrar:
+    """Holds the SIFT detector and matcher (not thread-safe: one per pipeline)."""
+
+    def __init__(self, params: RegisterParams = RegisterParams()):
+        self.params = params
+        self._sift = cv2.SIFT_create(nfeatures=params.n_features, contrastThreshold=params.contrast_threshold)
+        self._matcher = cv2.BFMatcher(cv2.NORM_L2)
+
+    def detect(self, bev_gray: np.ndarray) -> Features:
+        if bev_gray.ndim != 2:
+            raise VisionError("registration needs a single-channel BEV")
+        sc = self.params.scale
+        small = cv2.resize(bev_gray, None, fx=sc, fy=sc, interpolation=cv2.INTER_AREA) if sc != 1 else bev_gray
+        kps, desc = self._sift.detectAndCompute(small, None)
+        if not kps or desc is None:
+            return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
+        # INTER_AREA maps pixel centres: full = (small + 0.5) / sc - 0.5
+        xy = (np.array([k.pt for k in kps], dtype=np.float64) + 0.5) / sc - 0.5
+        return Features(xy, desc)
+
+    def register(self, new: Features, prev: Features, predicted: np.ndarray,
+                 centre_px: tuple[float, float]) -> Registration:
+        """Motion new -> prev, searched around ``predicted`` (3x3, new BEV px -> prev BEV px)."""
+        p = self.params
+        if len(new.xy) < p.min_inliers or len(prev.xy) < p.min_inliers:
+            return Registration(False, f"too few keypoints ({len(new.xy)}/{len(prev.xy)})", None, None, 0, 0)
+        guess = _apply(predicted, new.xy)
+        d2 = ((guess[:, None, :] - prev.xy[None, :, :]) ** 2).sum(axis=2)
+        mask = (d2 <= p.search_radius_px ** 2).astype(np.uint8)
+        pairs = self._matcher.knnMatch(new.desc, prev.desc, k=2, mask=mask)
+        good = []
+        for m in pairs:
+            if len(m) == 1 or (len(m) == 2 and m[0].distance < p.ratio * m[1].distance):
+                good.append((m[0].queryIdx, m[0].trainIdx))
+        if len(good) < p.min_inliers:
+            return Registration(False, f"too few matches ({len(good)})", None, None, 0, len(good))
+        idx = np.array(good)
+        src, dst = new.xy[idx[:, 0]], prev.xy[idx[:, 1]]
+        H, inl = cv2.findHomography(src, dst, cv2.RANSAC, p.ransac_px, maxIters=2000, confidence=0.995)
+        if H is None or inl is None:
+            return Registration(False, "RANSAC found no homography", None, None, 0, len(good))
+        inl = inl.ravel().astype(bool)
+        n_in = int(inl.sum())
+        src, dst = src[inl], dst[inl]
+        if n_in < p.min_inliers or n_in < p.min_inlier_share * len(good):
+            return Registration(False, f"too few inliers ({n_in} of {len(good)})", H, None, n_in, len(good))
+        det = float(np.linalg.det(H[:2, :2] / H[2, 2]))
+        if not (0.9 < det < 1.1) or np.abs(H[2, :2]).max() > 2e-4:
+            return Registration(False, f"degenerate homography (det {det:.3f})", H, None, n_in, len(good))
+        rigid = fit_rigid(src, dst)
+        c = np.array([centre_px], dtype=np.float64)
+        gap = float(np.linalg.norm(_apply(rigid, c) - _apply(predicted, c)))
+        rot = float(np.degrees(np.arctan2(rigid[1, 0], rigid[0, 0])))
+        if gap > p.max_disagreement_px:
+            return Registration(False, f"disagrees with odometry by {gap:.1f} px", H, rigid, n_in, len(good), src, dst)
+        if abs(rot) > p.max_rotation_deg:
+            return Registration(False, f"rotation {rot:.2f} deg implausible", H, rigid, n_in, len(good), src, dst)
+        return Registration(True, "", H, rigid, n_in, len(good), src, dst)
+
+
+def _apply(M: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    p = np.concatenate([xy, np.ones((len(xy), 1))], axis=1) @ M.T
+    return p[:, :2] / p[:, 2:3]
+
+
+apply_h = _apply
+
+
+def fit_rigid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Least-squares rotation + translation (no scale) taking ``src`` onto ``dst`` (Kabsch)."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    S = (src - cs).T @ (dst - cd)
+    U, _, Vt = np.linalg.svd(S)
+    D = np.diag([1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    t = cd - R @ cs
+    M = np.eye(3)
+    M[:2, :2], M[:2, 2] = R, t
+    return M
