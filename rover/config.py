@@ -44,7 +44,7 @@ class SimRoadConfig:
     photo_mm_per_px: float = opt(1.0, min=0.2, max=5.0, help="ground size of one photograph pixel, mm")
     longitudinal_cracks: int = opt(3, min=0, max=100, help="synthetic long longitudinal cracks")
     crack_width_mm: tuple[float, float] = opt((1.0, 4.0), help="range of synthetic crack widths, mm")
-    photo_crack_share: float = opt(0.3, min=0.0, max=1.0, help="share of photo tiles that keep their real crack (the rest are inpainted clean)")
+    photo_crack_share: float = opt(0.2, min=0.0, max=1.0, help="share of photo tiles that keep their real crack (the rest are inpainted clean)")
 
 
 @dataclass
@@ -131,6 +131,27 @@ class RunConfig:
 class StitchConfig:
     enabled: bool = opt(True, help="build the strip map during the run")
     mm_per_px: float = opt(1.0, min=0.1, max=10.0, help="ground resolution of the bird's-eye view and strip")
+    footprint_far_m: float = opt(0.55, min=0.1, max=5.0, help="bird's-eye view reaches this far ahead of the camera, m")
+    half_width_m: float = opt(0.4, min=0.05, max=3.0, help="bird's-eye view half width (cropped further to what the frame sees), m")
+    paint_near_m: float = opt(0.10, min=0.0, max=5.0, help="frames paint the strip from this ground distance ahead...")
+    paint_far_m: float = opt(0.40, min=0.05, max=5.0, help="...to this one (best-resolved part of the footprint), m")
+    enhance_sigma_px: float = opt(0.8, min=0.0, max=5.0, help="Gaussian smoothing of each frame, px")
+    enhance_sharpen: float = opt(0.5, min=0.0, max=5.0, help="weight of the Laplacian sharpening term")
+    register_scale: float = opt(0.5, min=0.1, max=1.0, help="SIFT runs on the bird's-eye view resized by this factor")
+    sift_features: int = opt(500, min=50, max=5000, help="SIFT keypoints per frame")
+    min_inliers: int = opt(20, min=6, max=1000, help="fewer RANSAC inliers = rejected registration, odometry used")
+    max_disagreement_mm: float = opt(25.0, min=1.0, max=500.0, help="registration further than this from the odometry prediction is rejected")
+    blend_sigma_px: float = opt(6.0, min=0.5, max=100.0, help="width of the Gaussian alpha ramp at the stitching frontier")
+    pyramid_levels: int = opt(0, min=0, max=6, help="Laplacian-pyramid blending of the overlap; 0 = alpha only")
+    ba_every: int = opt(5, min=0, max=1000, help="windowed bundle adjustment every N frames; 0 = off")
+    ba_window: int = opt(10, min=3, max=100, help="frames in the bundle-adjustment window")
+    ba_smoothness: float = opt(0.05, min=0.0, max=100.0, help="weight of the smoothness term on consecutive motions")
+    odometry_scale_sigma: float = opt(0.015, min=0.0001, max=1.0, help="relative scale uncertainty of odometry")
+    bev_scale_sigma: float = opt(0.003, min=0.0001, max=1.0, help="relative scale uncertainty of the calibrated bird's-eye view")
+    tile_px: int = opt(1024, min=64, max=8192, help="strip tile size, px")
+    cache_tiles: int = opt(8, min=2, max=256, help="strip tiles held in memory")
+    stretch_px: int = opt(1024, min=64, max=100000, help="finished strip handed to the detector in stretches of this many columns")
+    flush_every: int = opt(20, min=1, max=100000, help="write tiles, strip.json and trajectory.csv every N frames")
 
 
 @dataclass
