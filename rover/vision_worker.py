@@ -27,19 +27,27 @@ class FrameConsumer(Protocol):
     def close(self) -> None: ...
 
 
-def make_onboard_vision(cfg, bundle_dir: Path, camera_model, log_event: Callable[[dict], None],
-                        notify: Callable[[str], None]) -> FrameConsumer | None:
-    """The on-board vision of the config (None when vision is disabled)."""
-    if not cfg.vision.enabled:
-        return None
+def check_vision_available() -> None:
+    """VisionError now (at start-up) when vision is enabled but not installed."""
+    _onboard_module()
+
+
+def _onboard_module():
     try:
-        mod = importlib.import_module("vision.onboard")
+        return importlib.import_module("vision.onboard")
     except ModuleNotFoundError as e:
         if e.name == "vision.onboard":
             raise VisionError("vision.enabled is true but vision/onboard.py is not installed "
                               "(set vision.enabled: false to record without on-board vision)") from e
         raise
-    return mod.OnboardVision(cfg, bundle_dir, camera_model, log_event, notify)
+
+
+def make_onboard_vision(cfg, bundle_dir: Path, camera_model, log_event: Callable[[dict], None],
+                        notify: Callable[[str], None]) -> FrameConsumer | None:
+    """The on-board vision of the config (None when vision is disabled)."""
+    if not cfg.vision.enabled:
+        return None
+    return _onboard_module().OnboardVision(cfg, bundle_dir, camera_model, log_event, notify)
 
 
 class VisionWorker:
@@ -100,16 +108,25 @@ class VisionWorker:
         if self.error is not None:
             raise VisionError(f"on-board vision failed: {type(self.error).__name__}: {self.error}") from self.error
 
-    def close(self, drain_timeout_s: float = 30.0) -> None:
-        """Let vision finish the queued frames (bounded wait), stop the thread, close the consumer."""
-        if self._thread.is_alive():
-            try:
-                self._queue.put(None, timeout=drain_timeout_s)
-            except queue.Full:
-                pass
-            self._thread.join(timeout=drain_timeout_s)
-            self._stop.set()
-            self._thread.join(timeout=1.0)
+    def close(self, drain_timeout_s: float = 30.0, tick: Callable[[], None] | None = None) -> None:
+        """Let vision finish the queued frames (bounded wait), stop the thread, close the consumer.
+
+        ``tick`` is called while waiting (the daemon feeds its watchdogs with it)."""
+        deadline = time.monotonic() + drain_timeout_s
+        sentinel_in = False
+        while self._thread.is_alive() and time.monotonic() < deadline:
+            if not sentinel_in:
+                try:
+                    self._queue.put(None, timeout=0.2)
+                    sentinel_in = True
+                except queue.Full:
+                    pass
+            else:
+                self._thread.join(timeout=0.2)
+            if tick is not None:
+                tick()
+        self._stop.set()
+        self._thread.join(timeout=1.0)
         self.consumer.close()
         if self._thread.is_alive():
             raise VisionError(f"on-board vision did not finish within {drain_timeout_s:g} s")

@@ -1,0 +1,116 @@
+# The rover's configuration: every key, its default and what it means.
+# Loaded by `rover run --config FILE` into validated dataclasses (rover/config.py):
+# an unknown key, a wrong type or an out-of-range value stops the daemon with the
+# key and this file named. Any key can be overridden on the command line, e.g.
+# `rover run --config config/rover.yaml --run.speed-mps 0.4`.
+# Generated from the schema by `python -m rover.config_doc`; edit values freely.
+
+vehicle:
+  id: rover01  # vehicle identifier, used in bundle names and uploads
+
+camera:
+  backend: sim  # camera driver (one of sim, picamera2, replay)
+  width: 800  # frame width, px (range [64, 4056])
+  height: 600  # frame height, px (range [48, 3040])
+  fps: 10.0  # capture rate, frames per second (range [0.5, 120.0])
+  exposure_us: 2000  # fixed exposure time, microseconds (range [10, 200000])
+  analogue_gain: 2.0  # fixed analogue gain (range [1.0, 16.0])
+  calibration: null  # camera.yaml with K, dist, tilt_deg, height_m (picamera2)
+  replay_bundle: null  # bundle to play back (replay backend)
+  replay_realtime: true  # replay at the recorded frame times
+  stall_timeout_s: 2.0  # no frame within this time = camera stall (range [0.1, 60.0])
+  jpeg_quality: 92  # JPEG quality of stored frames (range [50, 100])
+
+motor:
+  backend: sim  # 'serial' = a real controller on `port`; 'sim' = simulated controller on a pty (one of serial, sim)
+  port: /dev/ttyAMA0  # serial device of the motor controller
+  baud: 115200  # serial baud rate (range [1200, 3000000])
+  failsafe_timeout_s: 0.3  # controller stops motors when no valid packet arrives in this time (range [0.05, 5.0])
+  ack_timeout_s: 0.1  # wait for an acknowledgement (range [0.01, 2.0])
+  retries: 3  # retransmissions before the link counts as lost (range [0, 20])
+  heartbeat_hz: 10.0  # heartbeat / odometry polling rate (range [1.0, 100.0])
+
+operator:
+  button:
+    backend: mock  # 'gpio' = gpiozero on a real pin; 'mock' = gpiozero MockFactory (one of gpio, mock, none)
+    pin: 17  # BCM pin of the start/stop button (range [0, 40])
+    hold_s: 3.0  # hold this long = stop now (range [0.5, 30.0])
+    bounce_s: 0.05  # debounce time (range [0.0, 1.0])
+  console:
+    backend: sim  # 'serial' = `port`; 'sim' = a pty whose path is logged (one of serial, sim, none)
+    port: /dev/ttyGS0  # serial device of the operator console
+    baud: 115200  # baud (range [1200, 3000000])
+
+pose:
+  imu: none  # heading source; 'none' = the fixed heading (one of none, sim)
+  fixed_heading_rad: 0.0  # heading when no IMU is configured (range [-3.1416, 3.1416])
+
+run:
+  speed_mps: 0.5  # fixed driving speed (range [0.05, 3.0])
+  distance_m: 0.0  # stop after this odometry distance; 0 = until stopped (range [0.0, 100000.0])
+  out_dir: runs  # folder that receives one bundle per run
+  min_free_mb: 200.0  # stop the run when free space falls below this (range [0.0, 1000000.0])
+  max_run_mb: 0.0  # stop the run when the bundle exceeds this size; 0 = no limit (range [0.0, 10000000.0])
+  vision_queue: 8  # frames waiting for vision before new ones are dropped (range [1, 1000])
+  autostart: false  # start a run as soon as the hardware is up
+
+vision:
+  enabled: true  # run on-board vision (stitching, detection)
+  stitch:
+    enabled: true  # build the strip map during the run
+    mm_per_px: 1.0  # ground resolution of the bird's-eye view and strip (range [0.1, 10.0])
+    footprint_far_m: 0.55  # bird's-eye view reaches this far ahead of the camera, m (range [0.1, 5.0])
+    half_width_m: 0.4  # bird's-eye view half width (cropped further to what the frame sees), m (range [0.05, 3.0])
+    paint_near_m: 0.1  # frames paint the strip from this ground distance ahead... (range [0.0, 5.0])
+    paint_far_m: 0.4  # ...to this one (best-resolved part of the footprint), m (range [0.05, 5.0])
+    enhance_sigma_px: 0.8  # Gaussian smoothing of each frame, px (range [0.0, 5.0])
+    enhance_sharpen: 0.5  # weight of the Laplacian sharpening term (range [0.0, 5.0])
+    register_scale: 0.5  # SIFT runs on the bird's-eye view resized by this factor (range [0.1, 1.0])
+    sift_features: 500  # SIFT keypoints per frame (range [50, 5000])
+    min_inliers: 20  # fewer RANSAC inliers = rejected registration, odometry used (range [6, 1000])
+    max_disagreement_mm: 25.0  # registration further than this from the odometry prediction is rejected (range [1.0, 500.0])
+    blend_sigma_px: 6.0  # width of the Gaussian alpha ramp at the stitching frontier (range [0.5, 100.0])
+    pyramid_levels: 0  # Laplacian-pyramid blending of the overlap; 0 = alpha only (range [0, 6])
+    ba_every: 5  # windowed bundle adjustment every N frames; 0 = off (range [0, 1000])
+    ba_window: 10  # frames in the bundle-adjustment window (range [3, 100])
+    ba_smoothness: 0.05  # weight of the smoothness term on consecutive motions (range [0.0, 100.0])
+    odometry_scale_sigma: 0.015  # relative scale uncertainty of odometry (range [0.0001, 1.0])
+    bev_scale_sigma: 0.003  # relative scale uncertainty of the calibrated bird's-eye view (range [0.0001, 1.0])
+    tile_px: 1024  # strip tile size, px (range [64, 8192])
+    cache_tiles: 8  # strip tiles held in memory (range [2, 256])
+    stretch_px: 1024  # finished strip handed to the detector in stretches of this many columns (range [64, 100000])
+    flush_every: 20  # write tiles, strip.json and trajectory.csv every N frames (range [1, 100000])
+  detect:
+    enabled: true  # run the crack detector during the run
+    model: models/crack-yolov8n-seg.onnx  # YOLOv8-seg ONNX model
+    confidence: 0.3  # minimum instance confidence (range [0.0, 1.0])
+
+sim:
+  road:
+    seed: 7  # seed of the virtual road
+    length_m: 200.0  # length of the virtual road, m (range [1.0, 10000.0])
+    width_m: 3.0  # width of the virtual road, m (range [0.5, 20.0])
+    resolution_mm: 1.0  # texture resolution, mm per pixel (range [0.25, 5.0])
+    photos_dir: null  # folder of road photographs (default: the ones shipped in the repo)
+    photo_mm_per_px: 1.0  # ground size of one photograph pixel, mm (range [0.2, 5.0])
+    longitudinal_cracks: 3  # synthetic long longitudinal cracks (range [0, 100])
+    crack_width_mm: [1.0, 4.0]  # range of synthetic crack widths, mm
+    photo_crack_share: 0.2  # share of photo tiles that keep their real crack (the rest are inpainted clean) (range [0.0, 1.0])
+  camera:
+    model: null  # camera.yaml of the simulated camera (default: built-in)
+    tilt_deg: 30.0  # camera tilt from straight down, toward travel (range [0.0, 70.0])
+    height_m: 0.6  # camera height above ground, m (range [0.1, 3.0])
+    hfov_deg: 70.0  # horizontal field of view (range [20.0, 150.0])
+    noise_sigma: 2.0  # sensor noise, DN (0-255) (range [0.0, 50.0])
+    motion_blur: true  # blur from speed x exposure
+    exposure_drift: 0.08  # relative amplitude of slow exposure changes (range [0.0, 0.9])
+    shadows: false  # mottled shadows (trees) over the road
+    vibration_pitch_deg: 0.3  # pitch vibration amplitude, degrees (range [0.0, 5.0])
+    vibration_height_mm: 2.0  # height vibration amplitude, mm (range [0.0, 50.0])
+  motor:
+    odometry_scale_bias: 0.015  # relative scale error of simulated odometry (range [-0.1, 0.1])
+    odometry_noise_mps: 0.005  # speed noise of simulated odometry (range [0.0, 0.5])
+    accel_mps2: 0.5  # acceleration limit of the simulated vehicle (range [0.05, 10.0])
+    lateral_wander_m: 0.01  # slow lateral wander of the true path (range [0.0, 0.5])
+    heading_wander_deg: 0.2  # slow heading wander of the true path (range [0.0, 10.0])
+  truth_dir: null  # where the simulator writes its ground truth

@@ -1,0 +1,109 @@
+"""`rover run --config FILE` (the daemon) and `rover drive --sim` (one simulated inspection).
+
+Both accept every config key as an override (``--run.speed-mps 1.0``), built from
+the schema by rover.configschema.add_overrides.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import shutil
+import signal
+import threading
+import time
+from pathlib import Path
+
+from rover.bundle_repair import rehash_bundle
+from rover.config import RoverConfig, load_config
+from rover.configschema import add_overrides, apply_overrides
+from rover.daemon import Daemon
+from rover.errors import ConfigError
+from rover.logsetup import setup_logging
+from rover.notify import notifier_from_env
+
+log = logging.getLogger(__name__)
+
+
+def _load(args: argparse.Namespace, extra: dict | None = None) -> RoverConfig:
+    overrides = apply_overrides(extra or {}, args)
+    return load_config(args.config, overrides=overrides)
+
+
+def _serve(daemon: Daemon) -> int:
+    """Run the daemon in this (main) thread with SIGTERM/SIGINT ending it in order."""
+    def on_signal(signum, _frame):
+        daemon.request_shutdown(signal.Signals(signum).name)
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        return daemon.run()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _run(args: argparse.Namespace) -> int:
+    setup_logging(args.log_level)
+    cfg = _load(args)
+    with notifier_from_env() as notifier:
+        return _serve(Daemon(cfg, notifier))
+
+
+def _press_start_when_ready(daemon: Daemon, stop: threading.Event) -> None:
+    while not daemon.ready.wait(0.1):
+        if stop.is_set():
+            return
+    button = daemon.hw.sim.button
+    log.info("pressing the start button")
+    button.tap(0.1)
+
+
+def _drive(args: argparse.Namespace) -> int:
+    if not args.sim:
+        raise ConfigError("rover drive needs --sim (on the vehicle, use `rover run --config FILE`)")
+    setup_logging(args.log_level)
+    out = Path(args.out)
+    truth_tmp = out / f".sim-truth-{os.getpid()}-{time.monotonic_ns()}"
+    forced = {"camera": {"backend": "sim"}, "motor": {"backend": "sim"},
+              "operator": {"button": {"backend": "mock"}},
+              "run": {"distance_m": args.distance, "out_dir": str(out), "autostart": False},
+              "sim": {"truth_dir": str(truth_tmp)}}
+    cfg = _load(args, forced)
+    daemon = Daemon(cfg, notifier_from_env(), exit_after_runs=1)
+    stop = threading.Event()
+    presser = threading.Thread(target=_press_start_when_ready, args=(daemon, stop), name="start-button")
+    presser.start()
+    try:
+        _serve(daemon)
+    finally:
+        stop.set()
+        presser.join()
+        daemon.notifier.close()
+    if not daemon.bundles:
+        raise ConfigError("the run did not start")     # only when stopped before the first frame
+    bundle = daemon.bundles[-1]
+    if truth_tmp.is_dir():
+        shutil.move(str(truth_tmp), str(bundle / "sim"))
+        rehash_bundle(bundle)
+    else:
+        log.warning("the simulated camera wrote no ground truth into %s", truth_tmp)
+    print(bundle, flush=True)
+    return 0
+
+
+def register(subparsers) -> None:
+    r = subparsers.add_parser("run", help="the rover daemon (systemd starts it)")
+    r.add_argument("--config", required=True, type=Path, help="YAML config, e.g. config/rover.yaml")
+    r.add_argument("--log-level", default="INFO")
+    add_overrides(r, RoverConfig)
+    r.set_defaults(func=_run)
+
+    d = subparsers.add_parser("drive", help="one complete inspection run in simulation")
+    d.add_argument("--sim", action="store_true", help="simulated drivers (required)")
+    d.add_argument("--distance", type=float, default=20.0, metavar="M", help="drive this far (odometry), m")
+    d.add_argument("--out", default="runs", metavar="DIR", help="folder that receives the bundle")
+    d.add_argument("--config", type=Path, default=None, help="YAML config (default: built-in defaults)")
+    d.add_argument("--log-level", default="INFO")
+    add_overrides(d, RoverConfig)
+    d.set_defaults(func=_drive)
