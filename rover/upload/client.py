@@ -1,0 +1,312 @@
+"""The vehicle's upload client: one tus upload per bundle file, then a verified commit.
+
+:class:`BundleUploader` sends every file the manifest lists plus ``manifest.json``
+itself, in chunks that each carry an ``Upload-Checksum`` (sha256). After any failure it
+asks the server for the offset (HEAD) and goes on from there, so an interruption costs at
+most the chunk in flight. The bundle counts as delivered only when the commit answer
+carries, for every manifest file, the sha256 the manifest promises; only then is
+``upload.json`` set to ``delivered`` (and files deleted, if asked).
+"""
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import urljoin, urlsplit
+
+import aiohttp
+
+from rover.bundle import MANIFEST
+from rover.errors import AuthError, BundleError, UploadError
+from rover.upload import tus
+from rover.upload.state import FileState, UploadState, load_state, save_state, utc_now
+from rover.upload.throttle import Backoff, RateLimiter
+
+PIECE_BYTES = 64 * 1024
+
+
+class _Transient(Exception):
+    """A failure worth retrying after a back-off (server restarting, link down, 5xx)."""
+
+
+class _Gone(Exception):
+    """The server no longer has this upload (expired or removed): create it again."""
+
+
+@dataclass
+class UploadStats:
+    bytes_total: int = 0
+    bytes_already_on_server: int = 0
+    bytes_sent: int = 0            # chunk bytes handed to the socket, re-sends included
+    bytes_acked: int = 0           # chunk bytes the server acknowledged
+    checksum_rejections: int = 0
+    retries: int = 0
+
+    @property
+    def bytes_resent(self) -> int:
+        return max(0, self.bytes_sent - self.bytes_acked)
+
+
+def manifest_files(bundle: Path) -> tuple[bytes, dict[str, dict]]:
+    """Raw manifest and its file table; each listed file must exist with its listed size."""
+    p = bundle / MANIFEST
+    try:
+        raw = p.read_bytes()
+        files = json.loads(raw)["files"]
+    except FileNotFoundError as e:
+        raise BundleError(f"{p}: missing; a bundle is uploaded only after the run closed it "
+                          "(or `rover bundle repair`)") from e
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise BundleError(f"{p}: unreadable manifest: {e}") from e
+    for rel, entry in files.items():
+        f = bundle / rel
+        try:
+            size = f.stat().st_size
+        except OSError as e:
+            raise BundleError(f"{f}: listed in the manifest but missing") from e
+        if size != entry.get("bytes"):
+            raise BundleError(f"{f}: {size} bytes, the manifest says {entry.get('bytes')}")
+    return raw, files
+
+
+class BundleUploader:
+    def __init__(self, bundle: str | Path, server_url: str, token: str, *, chunk_bytes: int = 4 << 20,
+                 bandwidth_bps: float | None = None, max_failures: int = 10, backoff_base_s: float = 0.25,
+                 backoff_max_s: float = 30.0, progress: bool = False, sock_read_timeout_s: float = 60.0):
+        self.bundle = Path(bundle)
+        if not self.bundle.is_dir():
+            raise BundleError(f"{self.bundle}: not a bundle folder")
+        parts = urlsplit(server_url)
+        if parts.scheme not in ("http", "https") or not parts.netloc:
+            raise UploadError(f"bad server URL {server_url!r}: expected http(s)://host[:port]")
+        self.server_url = server_url.rstrip("/") + "/"
+        self.token = token
+        if chunk_bytes < 1:
+            raise UploadError("chunk size must be positive")
+        self.chunk_bytes = chunk_bytes
+        self.limiter = RateLimiter(bandwidth_bps)
+        self.backoff = Backoff(backoff_base_s, backoff_max_s, max_failures)
+        self.progress = progress
+        self.sock_read_timeout_s = sock_read_timeout_s
+        self.stats = UploadStats()
+        self._bar = None
+        self._offsets: dict[str, int] = {}
+
+    # ---- public --------------------------------------------------------------
+    def upload(self) -> UploadState:
+        """Deliver the bundle (resuming where the last attempt stopped); the delivered state."""
+        return asyncio.run(self.upload_async())
+
+    async def upload_async(self) -> UploadState:
+        raw, files = manifest_files(self.bundle)
+        man_sha = hashlib.sha256(raw).hexdigest()
+        st = load_state(self.bundle)
+        if st is not None and st.delivered and st.server == self.server_url and st.manifest_sha256 == man_sha:
+            return st
+        if st is None or st.server != self.server_url or st.manifest_sha256 != man_sha or st.delivered:
+            st = UploadState(server=self.server_url, manifest_sha256=man_sha, started_utc=utc_now())
+        order = sorted(files) + [MANIFEST]
+        sizes = {rel: files[rel]["bytes"] for rel in files} | {MANIFEST: len(raw)}
+        self.stats.bytes_total = sum(sizes.values())
+        headers = {"Authorization": f"Bearer {self.token}", "Tus-Resumable": tus.TUS_VERSION}
+        timeout = aiohttp.ClientTimeout(total=None, sock_connect=10, sock_read=self.sock_read_timeout_s)
+        async with aiohttp.ClientSession(headers=headers, timeout=timeout) as http:
+            self._open_bar()
+            try:
+                for _round in range(3):
+                    for rel in order:
+                        await self._retrying(self._send_file, http, st, rel, sizes[rel])
+                    missing = await self._retrying(self._commit, http, st, files)
+                    if not missing:
+                        return st
+                    for rel in missing:            # expired on the server meanwhile: send again
+                        st.files.pop(rel, None)
+                    save_state(self.bundle, st)
+                raise UploadError(f"{self.bundle.name}: server keeps reporting files missing: {', '.join(missing[:5])}")
+            finally:
+                if self._bar is not None:
+                    self._bar.close()
+
+    # ---- retries -------------------------------------------------------------
+    async def _retrying(self, op, *args):
+        while True:
+            try:
+                return await op(*args)
+            except (_Transient, aiohttp.ClientError, asyncio.TimeoutError, ConnectionError) as e:
+                if isinstance(e, UploadError):
+                    raise
+                if self.backoff.exhausted:
+                    raise UploadError(f"{self.bundle.name}: giving up after {self.backoff.failures} "
+                                      f"failed attempts in a row: {e}") from e
+                self.stats.retries += 1
+                await self.backoff.wait()
+
+    def _check_status(self, resp: aiohttp.ClientResponse, what: str, text: str = "") -> None:
+        s = resp.status
+        if s in (401, 403):
+            raise AuthError(f"{what}: the server refused the token ({s})")
+        if s in (404, 410):
+            raise _Gone()
+        if s == 507:
+            raise UploadError(f"{what}: server storage full (507 Insufficient Storage): {text}; "
+                              "the bundle stays here and resumes later")
+        if s in (408, 423, 429) or s >= 500:
+            raise _Transient(f"{what}: server answered {s}")
+        if s >= 400:
+            raise UploadError(f"{what}: server refused with {s}: {text}")
+
+    # ---- one file ------------------------------------------------------------
+    async def _send_file(self, http: aiohttp.ClientSession, st: UploadState, rel: str, length: int) -> None:
+        fs = st.files.get(rel)
+        if fs is not None and fs.done:
+            self._known(rel, length, first_look=True)
+            return
+        offset = None
+        if fs is not None and fs.url:
+            try:
+                offset = await self._head(http, fs.url, rel)
+            except _Gone:
+                fs = None
+        if fs is None or not fs.url:
+            fs = FileState(url=await self._create(http, st, rel, length), bytes=length)
+            st.files[rel] = fs
+            save_state(self.bundle, st)          # the URL first: a crash now resumes with HEAD
+            offset = 0
+        self._known(rel, offset, first_look=True)
+        with (self.bundle / rel).open("rb") as fh:
+            while offset < length:
+                fh.seek(offset)
+                chunk = fh.read(min(self.chunk_bytes, length - offset))
+                try:
+                    offset = await self._patch(http, fs.url, rel, offset, chunk)
+                except _Gone:
+                    st.files.pop(rel, None)
+                    save_state(self.bundle, st)
+                    raise _Transient(f"{rel}: upload vanished on the server")
+                except _ChecksumRejected:
+                    self.stats.checksum_rejections += 1
+                    offset = await self._head(http, fs.url, rel)
+                    continue
+                self.stats.bytes_acked += len(chunk)
+                self._known(rel, offset)
+                self.backoff.reset()
+        fs.done = True
+        save_state(self.bundle, st)
+
+    def _known(self, rel: str, offset: int, first_look: bool = False) -> None:
+        """Record that the server holds ``offset`` bytes of ``rel``; moves the progress bar."""
+        if first_look and rel not in self._offsets:
+            self.stats.bytes_already_on_server += offset
+        delta = offset - self._offsets.get(rel, 0)
+        self._offsets[rel] = offset
+        if self._bar is not None and delta > 0:
+            self._bar.update(delta)
+
+    async def _create(self, http: aiohttp.ClientSession, st: UploadState, rel: str, length: int) -> str:
+        headers = {"Upload-Length": str(length), "Upload-Metadata": tus.encode_metadata(
+            {"bundle": self.bundle.name, "path": rel})}
+        async with http.post(urljoin(self.server_url, "files/"), headers=headers) as resp:
+            text = await resp.text()
+            if resp.status in (404, 410):
+                raise UploadError(f"{rel}: the server has no tus endpoint at {self.server_url}files/")
+            self._check_status(resp, f"create {rel}", text)
+            loc = resp.headers.get("Location")
+            if resp.status != 201 or not loc:
+                raise UploadError(f"create {rel}: expected 201 with a Location, got {resp.status}")
+            return urljoin(self.server_url, loc)
+
+    async def _head(self, http: aiohttp.ClientSession, url: str, rel: str) -> int:
+        async with http.head(url) as resp:
+            self._check_status(resp, f"offset of {rel}")
+            try:
+                return tus.parse_nonneg_int(resp.headers.get("Upload-Offset"), "Upload-Offset")
+            except ValueError as e:
+                raise UploadError(f"offset of {rel}: {e}") from e
+
+    async def _patch(self, http: aiohttp.ClientSession, url: str, rel: str, offset: int, chunk: bytes) -> int:
+        headers = {"Content-Type": tus.OFFSET_CONTENT_TYPE, "Upload-Offset": str(offset),
+                   "Upload-Checksum": tus.checksum_header(chunk), "Content-Length": str(len(chunk))}
+        async with http.patch(url, headers=headers, data=self._paced(chunk)) as resp:
+            text = await resp.text()
+            if resp.status == tus.STATUS_CHECKSUM_MISMATCH:
+                raise _ChecksumRejected()
+            if resp.status == 409:              # offsets disagree: ask the server where it is
+                raise _Transient(f"{rel}: offset conflict at {offset}")
+            self._check_status(resp, f"send {rel}", text)
+            new = tus.parse_nonneg_int(resp.headers.get("Upload-Offset"), "Upload-Offset")
+        if new != offset + len(chunk):
+            raise UploadError(f"send {rel}: server acknowledged offset {new}, expected {offset + len(chunk)}")
+        return new
+
+    async def _paced(self, chunk: bytes):
+        view = memoryview(chunk)
+        for i in range(0, len(chunk), PIECE_BYTES):
+            piece = view[i:i + PIECE_BYTES]
+            await self.limiter.take(len(piece))
+            self.stats.bytes_sent += len(piece)
+            yield bytes(piece)
+
+    # ---- commit --------------------------------------------------------------
+    async def _commit(self, http: aiohttp.ClientSession, st: UploadState, files: dict[str, dict]) -> list[str]:
+        url = urljoin(self.server_url, f"bundles/{self.bundle.name}/commit")
+        async with http.post(url, json={"manifest_sha256": st.manifest_sha256}) as resp:
+            text = await resp.text()
+            if resp.status == 409:
+                body = _json_or_empty(text)
+                if body.get("mismatched"):
+                    raise UploadError(f"{self.bundle.name}: the server received files that do not match the "
+                                      f"manifest: {', '.join(body['mismatched'][:5])} (run `rover bundle check`)")
+                if body.get("missing"):
+                    return list(body["missing"])
+                raise UploadError(f"commit {self.bundle.name}: {body.get('error', text)}")
+            if resp.status in (404, 410):
+                raise UploadError(f"commit {self.bundle.name}: the server has no bundle endpoint at {url}")
+            self._check_status(resp, f"commit {self.bundle.name}", text)
+            body = _json_or_empty(text)
+        confirmed = body.get("files") if isinstance(body.get("files"), dict) else {}
+        wrong = [rel for rel, e in files.items() if (confirmed.get(rel) or {}).get("sha256") != e["sha256"]]
+        if not body.get("verified") or wrong:
+            raise UploadError(f"{self.bundle.name}: the server did not confirm the sha256 of "
+                              f"{len(wrong)} file(s), e.g. {', '.join(wrong[:3])}; not marked delivered")
+        st.state = "delivered"
+        st.delivered_utc = utc_now()
+        st.confirmed = {rel: confirmed[rel]["sha256"] for rel in files}
+        save_state(self.bundle, st)
+        return []
+
+    # ---- progress ------------------------------------------------------------
+    def _open_bar(self) -> None:
+        if self.progress:
+            from tqdm import tqdm
+            self._bar = tqdm(total=self.stats.bytes_total, unit="B", unit_scale=True, desc=self.bundle.name)
+
+
+class _ChecksumRejected(Exception):
+    """The server discarded a chunk whose Upload-Checksum did not match (status 460)."""
+
+
+def _json_or_empty(text: str) -> dict:
+    try:
+        v = json.loads(text)
+    except ValueError:
+        return {}
+    return v if isinstance(v, dict) else {}
+
+
+def delete_delivered(bundle: Path, st: UploadState) -> int:
+    """Delete the content files the server confirmed, keeping manifest.json and upload.json as a receipt."""
+    if not st.delivered:
+        raise UploadError(f"{bundle}: not confirmed as delivered; nothing deleted")
+    n = 0
+    for rel in st.confirmed:
+        p = bundle / rel
+        if p.is_file():
+            p.unlink()
+            n += 1
+    for dirpath, dirnames, filenames in os.walk(bundle, topdown=False):
+        if Path(dirpath) != bundle and not os.listdir(dirpath):
+            os.rmdir(dirpath)
+    return n

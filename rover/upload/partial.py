@@ -1,0 +1,254 @@
+"""Partial uploads on the ingest server's disk: ``DIR/partial/<upload id>/``.
+
+Each upload is a folder with ``data`` (the bytes acknowledged so far, possibly followed by
+the torn tail of a chunk that a crash interrupted) and ``info.json`` (owner, target bundle
+and path, declared length and the acknowledged offset). ``info.json`` is replaced atomically
+only after the data is fsynced, so a restart resumes exactly at the last acknowledged chunk
+and truncates any torn tail. Uploads untouched for the expiry time are removed.
+"""
+from __future__ import annotations
+
+import asyncio
+import errno
+import hashlib
+import json
+import os
+import shutil
+import time
+import uuid
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import AsyncIterator
+
+from rover.errors import DiskFullError, ProtocolError
+
+
+class Refused(ProtocolError):
+    """A request the server refuses, with the HTTP status that says why."""
+
+    def __init__(self, status: int, message: str):
+        super().__init__(message)
+        self.status = status
+
+
+@dataclass
+class UploadInfo:
+    id: str
+    vehicle: str
+    bundle: str
+    path: str
+    length: int
+    offset: int
+    created_s: float
+    updated_s: float
+    sha256: str | None = None          # of the whole file, computed once complete
+
+    @property
+    def complete(self) -> bool:
+        return self.offset == self.length
+
+
+def write_json_atomic(path: Path, obj: object) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with tmp.open("w") as fh:
+        json.dump(obj, fh)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def _hash_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        while b := fh.read(1 << 20):
+            h.update(b)
+    return h.hexdigest()
+
+
+def tree_bytes(root: Path) -> int:
+    total = 0
+    for dirpath, _, files in os.walk(root):
+        for f in files:
+            try:
+                total += os.lstat(os.path.join(dirpath, f)).st_size
+            except OSError:
+                pass
+    return total
+
+
+class PartialStore:
+    """The set of partial uploads, with the size and disk limits that guard it."""
+
+    def __init__(self, data_dir: Path, *, expire_s: float, max_upload_bytes: int,
+                 max_bundle_bytes: int, max_disk_bytes: int = 0, min_free_bytes: int = 0):
+        self.data_dir = Path(data_dir)
+        self.root = self.data_dir / "partial"
+        self.bundles_dir = self.data_dir / "bundles"
+        self.expire_s = expire_s
+        self.max_upload_bytes = max_upload_bytes
+        self.max_bundle_bytes = max_bundle_bytes
+        self.max_disk_bytes = max_disk_bytes
+        self.min_free_bytes = min_free_bytes
+        self.uploads: dict[str, UploadInfo] = {}
+        self.locks: dict[str, asyncio.Lock] = {}
+        self.bytes_received = 0          # acknowledged chunk bytes, this process
+        self.bytes_discarded = 0         # bytes of refused or torn chunks, this process
+        self.checksum_mismatches = 0
+        self._bundles_bytes = 0
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.bundles_dir.mkdir(parents=True, exist_ok=True)
+        self._load()
+
+    # ---- start-up ------------------------------------------------------------
+    def _load(self) -> None:
+        for entry in sorted(self.root.iterdir()):
+            if entry.name.startswith("."):
+                # a creation or commit staging folder that a crash left behind
+                shutil.rmtree(entry, ignore_errors=True)
+                continue
+            try:
+                raw = json.loads((entry / "info.json").read_text())
+                info = UploadInfo(**raw)
+                size = (entry / "data").stat().st_size
+            except (OSError, ValueError, TypeError):
+                shutil.rmtree(entry, ignore_errors=True)
+                continue
+            if size < info.offset:
+                shutil.rmtree(entry, ignore_errors=True)   # acknowledged bytes lost: not trustworthy
+                continue
+            if size > info.offset:
+                os.truncate(entry / "data", info.offset)  # torn tail of an interrupted chunk
+            self.uploads[info.id] = info
+        self._bundles_bytes = tree_bytes(self.bundles_dir)
+        self.expire()
+
+    # ---- lookup --------------------------------------------------------------
+    def get(self, vehicle: str, upload_id: str) -> UploadInfo:
+        info = self.uploads.get(upload_id)
+        if info is None or info.vehicle != vehicle:   # another vehicle's upload does not exist for you
+            raise Refused(404, "no such upload")
+        if self.is_expired(info):
+            self.delete(info)
+            raise Refused(410, "upload expired")
+        return info
+
+    def of_bundle(self, vehicle: str, bundle: str) -> list[UploadInfo]:
+        return [u for u in self.uploads.values() if u.vehicle == vehicle and u.bundle == bundle]
+
+    def data_path(self, info: UploadInfo) -> Path:
+        return self.root / info.id / "data"
+
+    def expires_at(self, info: UploadInfo) -> float:
+        return info.updated_s + self.expire_s
+
+    def is_expired(self, info: UploadInfo) -> bool:
+        return time.time() > self.expires_at(info)
+
+    # ---- space ---------------------------------------------------------------
+    def note_bundle_bytes(self, delta: int) -> None:
+        self._bundles_bytes += delta
+
+    def _check_space(self, length: int) -> None:
+        reserved = sum(u.length for u in self.uploads.values())
+        if self.max_disk_bytes and self._bundles_bytes + reserved + length > self.max_disk_bytes:
+            raise DiskFullError(f"server storage quota reached: {length} more bytes do not fit in "
+                                f"{self.max_disk_bytes} (bundles {self._bundles_bytes}, partial {reserved})")
+        if self.min_free_bytes:
+            st = os.statvfs(self.root)
+            pending = sum(u.length - u.offset for u in self.uploads.values())
+            free = st.f_bavail * st.f_frsize
+            if free - pending - length < self.min_free_bytes:
+                raise DiskFullError(f"server disk nearly full: {free} bytes free, {pending} promised, "
+                                    f"{length} asked, {self.min_free_bytes} kept free")
+
+    # ---- creation / termination ---------------------------------------------
+    def create(self, vehicle: str, bundle: str, path: str, length: int) -> UploadInfo:
+        if length > self.max_upload_bytes:
+            raise Refused(413, f"upload of {length} bytes exceeds the limit of {self.max_upload_bytes}")
+        in_bundle = sum(u.length for u in self.of_bundle(vehicle, bundle))
+        if in_bundle + length > self.max_bundle_bytes:
+            raise Refused(413, f"bundle {bundle} would exceed the limit of {self.max_bundle_bytes} bytes")
+        self._check_space(length)
+        now = time.time()
+        info = UploadInfo(uuid.uuid4().hex, vehicle, bundle, path, length, 0, now, now)
+        staging = self.root / f".new-{info.id}"
+        try:
+            staging.mkdir()
+            (staging / "data").touch()
+            write_json_atomic(staging / "info.json", asdict(info))
+            os.rename(staging, self.root / info.id)
+        except OSError as e:
+            shutil.rmtree(staging, ignore_errors=True)
+            if e.errno in (errno.ENOSPC, errno.EDQUOT):
+                raise DiskFullError(f"server disk full while creating an upload: {e.strerror}") from e
+            raise
+        if length == 0:
+            info.sha256 = hashlib.sha256().hexdigest()
+            self._save(info)
+        self.uploads[info.id] = info
+        return info
+
+    def delete(self, info: UploadInfo) -> None:
+        self.uploads.pop(info.id, None)
+        self.locks.pop(info.id, None)
+        shutil.rmtree(self.root / info.id, ignore_errors=True)
+
+    def expire(self) -> int:
+        gone = [u for u in self.uploads.values() if self.is_expired(u)]
+        for u in gone:
+            self.delete(u)
+        return len(gone)
+
+    def _save(self, info: UploadInfo) -> None:
+        write_json_atomic(self.root / info.id / "info.json", asdict(info))
+
+    # ---- data ----------------------------------------------------------------
+    def lock(self, info: UploadInfo) -> asyncio.Lock:
+        return self.locks.setdefault(info.id, asyncio.Lock())
+
+    async def append(self, info: UploadInfo, offset: int, body: AsyncIterator[bytes],
+                     expected_digest: bytes | None) -> int:
+        """Write one PATCH body at ``offset``; acknowledge it only if whole and verified.
+
+        On any failure (checksum, too long, client gone, disk full) the data file is cut
+        back to the acknowledged offset so the upload stays exactly resumable.
+        """
+        if offset != info.offset:
+            raise Refused(409, f"Upload-Offset {offset} does not match the server's offset {info.offset}")
+        path = self.data_path(info)
+        h = hashlib.sha256()
+        written = 0
+        ok = False
+        try:
+            with path.open("r+b") as fh:
+                fh.seek(offset)
+                async for piece in body:
+                    if offset + written + len(piece) > info.length:
+                        raise Refused(413, f"body runs past the declared Upload-Length {info.length}")
+                    fh.write(piece)
+                    h.update(piece)
+                    written += len(piece)
+                if expected_digest is not None and h.digest() != expected_digest:
+                    self.checksum_mismatches += 1
+                    raise Refused(460, "Upload-Checksum does not match the chunk: chunk discarded, send it again")
+                fh.flush()
+                os.fsync(fh.fileno())
+            info.offset = offset + written
+            info.updated_s = time.time()
+            if info.complete:
+                info.sha256 = await asyncio.to_thread(_hash_file, path)
+            self._save(info)
+            ok = True
+        except OSError as e:
+            if e.errno in (errno.ENOSPC, errno.EDQUOT):
+                raise DiskFullError(f"server disk full: {e.strerror}") from e
+            raise
+        finally:
+            if not ok:
+                self.bytes_discarded += written
+                try:
+                    os.truncate(path, info.offset)
+                except OSError:
+                    pass
+        self.bytes_received += written
+        return info.offset

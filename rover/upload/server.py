@@ -1,0 +1,243 @@
+"""The ingest server: tus 1.0 endpoints, bundle commit and status on aiohttp.
+
+Routes (all but OPTIONS need ``Authorization: Bearer <token>``; ``/files`` routes also
+``Tus-Resumable: 1.0.0``):
+
+- ``OPTIONS /files/``: tus discovery (version, extensions, max size, checksum algorithm).
+- ``POST /files/``: create an upload; ``Upload-Metadata`` carries ``bundle`` and ``path``.
+- ``HEAD|PATCH|DELETE /files/<id>``: offset, append one checksummed chunk, terminate.
+- ``POST /bundles/<name>/commit`` with ``{"manifest_sha256": hex}``: verify and publish;
+  answers the sha256 of every manifest file as the server computed it.
+- ``GET /status``: what this vehicle delivered, what rover-hfr made of it, what is partial.
+"""
+from __future__ import annotations
+
+import asyncio
+import email.utils
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import AsyncIterator
+
+from aiohttp import web
+
+from rover.bundle import MANIFEST
+from rover.configschema import opt
+from rover.errors import DiskFullError, ProtocolError
+from rover.upload import tus
+from rover.upload.assemble import CommitResult, Incomplete, commit_bundle
+from rover.upload.hfrqueue import IngestDB
+from rover.upload.partial import PartialStore, Refused, UploadInfo, _hash_file
+from rover.upload.tokens import TokenStore
+
+log = logging.getLogger("rover.ingest")
+
+MB = 1 << 20
+READ_STALL_S = 30.0       # a PATCH body that stops flowing this long is dropped (and cut back)
+
+
+@dataclass
+class IngestConfig:
+    data: Path = opt(Path("ingest"), help="data folder: partial/, bundles/, logs/, ingest.sqlite")
+    host: str = opt("127.0.0.1", help="address to listen on")
+    port: int = opt(8470, min=0, max=65535, help="TCP port")
+    tokens: Path = opt(Path("tokens.txt"), help="per-vehicle tokens file")
+    expire_hours: float = opt(72.0, min=0.0, max=24 * 365.0, help="partial uploads untouched this long are removed")
+    hfr_command: str = opt("rover-hfr", help="command run by the worker with the bundle path appended")
+    max_bundle_mb: float = opt(20000.0, min=0.001, max=1e7, help="largest bundle accepted")
+    max_disk_mb: float = opt(0.0, min=0.0, max=1e9, help="quota for the data folder; 0 = only the disk's size")
+    min_free_mb: float = opt(100.0, min=0.0, max=1e9, help="refuse uploads that would leave less free disk")
+    worker: bool = opt(True, help="start the rover-hfr worker process")
+
+
+def _http_date(t: float) -> str:
+    return email.utils.formatdate(t, usegmt=True)
+
+
+class IngestServer:
+    def __init__(self, cfg: IngestConfig, tokens: TokenStore):
+        self.cfg = cfg
+        self.tokens = tokens
+        self.store = PartialStore(cfg.data, expire_s=cfg.expire_hours * 3600.0,
+                                  max_upload_bytes=int(cfg.max_bundle_mb * MB),
+                                  max_bundle_bytes=int(cfg.max_bundle_mb * MB),
+                                  max_disk_bytes=int(cfg.max_disk_mb * MB),
+                                  min_free_bytes=int(cfg.min_free_mb * MB))
+        self.db = IngestDB(cfg.data)
+        self._commit_locks: dict[str, asyncio.Lock] = {}
+        self._reconcile()
+
+    def close(self) -> None:
+        self.db.close()
+
+    def _reconcile(self) -> None:
+        """Record bundles published just before a crash that did not reach the database."""
+        for folder in sorted(self.store.bundles_dir.iterdir()):
+            if folder.name.startswith(".") or self.db.delivered_by(folder.name) is not None:
+                continue
+            try:
+                man = json.loads((folder / MANIFEST).read_text())
+                self.db.record_received(folder.name, str(man.get("vehicle", "?")), len(man["files"]),
+                                        sum(int(e["bytes"]) for e in man["files"].values()),
+                                        _hash_file(folder / MANIFEST))
+            except (OSError, ValueError, KeyError, TypeError) as e:
+                log.warning("bundle folder %s has no readable manifest: %s", folder, e)
+
+    # ---- app -----------------------------------------------------------------
+    def app(self) -> web.Application:
+        app = web.Application(middlewares=[self._middleware], client_max_size=4 * MB)
+        app.router.add_route("OPTIONS", "/files/", self.options)
+        app.router.add_post("/files/", self.create)
+        app.router.add_route("HEAD", "/files/{id}", self.head)
+        app.router.add_patch("/files/{id}", self.patch)
+        app.router.add_delete("/files/{id}", self.delete)
+        app.router.add_post("/bundles/{name}/commit", self.commit)
+        app.router.add_get("/status", self.status)
+        app.on_startup.append(self._start_reaper)
+        app.on_cleanup.append(self._stop_reaper)
+        return app
+
+    async def _start_reaper(self, app: web.Application) -> None:
+        period = max(1.0, min(60.0, self.cfg.expire_hours * 3600.0 / 4))
+
+        async def reap() -> None:
+            while True:
+                await asyncio.sleep(period)
+                n = self.store.expire()
+                if n:
+                    log.info("removed %d expired partial upload(s)", n)
+        app["reaper"] = asyncio.create_task(reap())
+
+    async def _stop_reaper(self, app: web.Application) -> None:
+        app["reaper"].cancel()
+
+    @web.middleware
+    async def _middleware(self, request: web.Request, handler) -> web.StreamResponse:
+        try:
+            if request.method != "OPTIONS":
+                vehicle = self.tokens.vehicle_for_header(request.headers.get("Authorization"))
+                if vehicle is None:
+                    raise Refused(401, "missing or wrong bearer token")
+                request["vehicle"] = vehicle
+                if request.path.startswith("/files") and request.headers.get("Tus-Resumable") != tus.TUS_VERSION:
+                    raise Refused(412, f"Tus-Resumable {tus.TUS_VERSION} required")
+            resp = await handler(request)
+        except Incomplete as e:
+            resp = web.json_response({"error": str(e), "missing": e.missing, "mismatched": e.mismatched}, status=409)
+        except Refused as e:
+            resp = web.json_response({"error": str(e)}, status=e.status)
+            if e.status == 401:
+                resp.headers["WWW-Authenticate"] = 'Bearer realm="rover-ingest"'
+            if e.status == 412:
+                resp.headers["Tus-Version"] = tus.TUS_VERSION
+        except DiskFullError as e:
+            log.warning("storage full: %s", e)
+            resp = web.json_response({"error": str(e)}, status=507)
+        except ProtocolError as e:
+            resp = web.json_response({"error": str(e)}, status=400)
+        except web.HTTPException as e:
+            resp = e
+        resp.headers["Tus-Resumable"] = tus.TUS_VERSION
+        return resp
+
+    # ---- tus -----------------------------------------------------------------
+    def _upload_headers(self, info: UploadInfo) -> dict[str, str]:
+        return {"Upload-Offset": str(info.offset), "Upload-Length": str(info.length),
+                "Upload-Expires": _http_date(self.store.expires_at(info)), "Cache-Control": "no-store"}
+
+    async def options(self, request: web.Request) -> web.Response:
+        return web.Response(status=204, headers={
+            "Tus-Version": tus.TUS_VERSION, "Tus-Extension": tus.TUS_EXTENSIONS,
+            "Tus-Max-Size": str(self.store.max_upload_bytes), "Tus-Checksum-Algorithm": tus.CHECKSUM_ALGORITHM})
+
+    async def create(self, request: web.Request) -> web.Response:
+        if "Upload-Defer-Length" in request.headers:
+            raise Refused(400, "Upload-Defer-Length is not supported: declare Upload-Length")
+        length = tus.parse_nonneg_int(request.headers.get("Upload-Length"), "Upload-Length")
+        meta = tus.decode_metadata(request.headers.get("Upload-Metadata", ""))
+        if "bundle" not in meta or "path" not in meta:
+            raise ProtocolError("Upload-Metadata must carry 'bundle' and 'path'")
+        bundle = tus.check_bundle_name(meta["bundle"])
+        path = tus.check_relative_path(meta["path"])
+        if (request.content_length or 0) > 0:
+            raise Refused(400, "creation-with-upload is not supported: send the data with PATCH")
+        info = self.store.create(request["vehicle"], bundle, path, length)
+        log.info("%s: created upload %s for %s/%s (%d bytes)", info.vehicle, info.id, bundle, path, length)
+        return web.Response(status=201, headers={"Location": f"/files/{info.id}", **self._upload_headers(info)})
+
+    def _lookup(self, request: web.Request) -> UploadInfo:
+        upload_id = request.match_info["id"]
+        if len(upload_id) != 32 or not all(c in "0123456789abcdef" for c in upload_id):
+            raise Refused(404, "no such upload")
+        return self.store.get(request["vehicle"], upload_id)
+
+    async def head(self, request: web.Request) -> web.Response:
+        return web.Response(status=200, headers=self._upload_headers(self._lookup(request)))
+
+    async def patch(self, request: web.Request) -> web.Response:
+        info = self._lookup(request)
+        if request.content_type != tus.OFFSET_CONTENT_TYPE:
+            raise Refused(415, f"Content-Type must be {tus.OFFSET_CONTENT_TYPE}")
+        offset = tus.parse_nonneg_int(request.headers.get("Upload-Offset"), "Upload-Offset")
+        digest = tus.parse_checksum(request.headers["Upload-Checksum"]) if "Upload-Checksum" in request.headers else None
+        if request.content_length is not None and offset + request.content_length > info.length:
+            raise Refused(413, f"chunk runs past the declared Upload-Length {info.length}")
+        lock = self.store.lock(info)
+        if lock.locked():
+            raise Refused(423, "another PATCH of this upload is in progress")
+        async with lock:
+            await self.store.append(info, offset, self._body(request), digest)
+        return web.Response(status=204, headers=self._upload_headers(info))
+
+    @staticmethod
+    async def _body(request: web.Request) -> AsyncIterator[bytes]:
+        while True:
+            try:
+                piece = await asyncio.wait_for(request.content.readany(), READ_STALL_S)
+            except asyncio.TimeoutError as e:
+                raise Refused(408, f"request body stalled for {READ_STALL_S:.0f} s") from e
+            if not piece:
+                return
+            yield piece
+
+    async def delete(self, request: web.Request) -> web.Response:
+        info = self._lookup(request)
+        if self.store.lock(info).locked():
+            raise Refused(423, "a PATCH of this upload is in progress")
+        self.store.delete(info)
+        return web.Response(status=204)
+
+    # ---- bundles -------------------------------------------------------------
+    async def commit(self, request: web.Request) -> web.Response:
+        bundle = tus.check_bundle_name(request.match_info["name"])
+        try:
+            body = await request.json()
+            manifest_sha = str(body["manifest_sha256"]).lower()
+        except (ValueError, KeyError, TypeError) as e:
+            raise ProtocolError('commit body must be JSON {"manifest_sha256": "<hex>"}') from e
+        if len(manifest_sha) != 64 or any(c not in "0123456789abcdef" for c in manifest_sha):
+            raise ProtocolError("manifest_sha256 must be 64 hex digits")
+        vehicle = request["vehicle"]
+        async with self._commit_locks.setdefault(bundle, asyncio.Lock()):
+            for u in self.store.of_bundle(vehicle, bundle):
+                if self.store.lock(u).locked():
+                    raise Refused(423, f"{u.path} is still being written")
+            result: CommitResult = commit_bundle(self.store, vehicle, bundle, manifest_sha,
+                                                 self.db.delivered_by(bundle))
+            nbytes = sum(e["bytes"] for e in result.files.values())
+            self.db.record_received(bundle, vehicle, len(result.files), nbytes, manifest_sha)
+        if not result.already_delivered:
+            log.info("%s: bundle %s verified and published (%d files, %d bytes)", vehicle, bundle,
+                     len(result.files), nbytes)
+        return web.json_response(result.to_json())
+
+    async def status(self, request: web.Request) -> web.Response:
+        vehicle = request["vehicle"]
+        partial = [{"id": u.id, "bundle": u.bundle, "path": u.path, "offset": u.offset, "length": u.length,
+                    "expires": _http_date(self.store.expires_at(u))}
+                   for u in self.store.uploads.values() if u.vehicle == vehicle]
+        return web.json_response({
+            "vehicle": vehicle, "bundles": self.db.status(vehicle), "partial": partial, "queue": self.db.counts(),
+            "counters": {"bytes_received": self.store.bytes_received, "bytes_discarded": self.store.bytes_discarded,
+                         "checksum_mismatches": self.store.checksum_mismatches}})

@@ -1,0 +1,68 @@
+"""The vehicle-side upload state, ``upload.json`` inside the bundle (never hashed).
+
+It remembers, per bundle file, the tus upload URL on the server, so a killed process or a
+reboot resumes with a HEAD instead of sending again; and, once the server has confirmed
+the sha256 of every manifest file, ``state: delivered`` with those hashes.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from rover.errors import BundleError
+
+STATE_FILE = "upload.json"
+
+
+@dataclass
+class FileState:
+    url: str | None = None
+    bytes: int = 0
+    done: bool = False
+
+
+@dataclass
+class UploadState:
+    server: str
+    manifest_sha256: str
+    state: str = "uploading"                  # uploading | delivered
+    files: dict[str, FileState] = field(default_factory=dict)
+    started_utc: str = ""
+    delivered_utc: str | None = None
+    confirmed: dict[str, str] = field(default_factory=dict)   # rel -> sha256 the server confirmed
+
+    @property
+    def delivered(self) -> bool:
+        return self.state == "delivered"
+
+
+def utc_now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+def load_state(bundle: Path) -> UploadState | None:
+    p = Path(bundle) / STATE_FILE
+    if not p.exists():
+        return None
+    try:
+        raw = json.loads(p.read_text())
+        files = {k: FileState(**v) for k, v in raw.pop("files", {}).items()}
+        st = UploadState(**raw, files=files)
+    except (OSError, ValueError, TypeError, AttributeError) as e:
+        raise BundleError(f"{p}: unreadable upload state ({e}); move it away to upload from scratch") from e
+    if st.state not in ("uploading", "delivered"):
+        raise BundleError(f"{p}: unknown upload state {st.state!r}")
+    return st
+
+
+def save_state(bundle: Path, st: UploadState) -> None:
+    p = Path(bundle) / STATE_FILE
+    tmp = p.with_name(f".{STATE_FILE}.tmp")
+    with tmp.open("w") as fh:
+        json.dump(asdict(st), fh, indent=1)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, p)

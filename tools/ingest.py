@@ -1,0 +1,107 @@
+"""``rover-ingest``: the backend's ingest server for rover bundles (tus 1.0), plus its rover-hfr worker.
+
+    rover-ingest --data DIR --host 127.0.0.1 --port P --tokens FILE
+                 [--expire-hours H] [--hfr-command CMD] [--max-bundle-mb N]
+                 [--max-disk-mb N] [--min-free-mb N] [--no-worker] [--config FILE]
+
+Options override the keys of ``--config`` (YAML, the keys of
+:class:`rover.upload.server.IngestConfig`). SIGTERM or SIGINT stops it cleanly.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import signal
+import subprocess
+import sys
+
+from aiohttp import web
+
+from rover.configschema import from_dict, load_yaml
+from rover.errors import RoverError
+from rover.upload.server import IngestConfig, IngestServer
+from rover.upload.tokens import TokenStore
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="rover-ingest", description=__doc__.split("\n")[0].strip("`"))
+    ap.add_argument("--config", help="YAML file with the same keys as the options")
+    ap.add_argument("--data", help="data folder (partial/, bundles/, logs/, ingest.sqlite)")
+    ap.add_argument("--host")
+    ap.add_argument("--port", type=int)
+    ap.add_argument("--tokens", help="tokens file: 'VEHICLE_ID TOKEN' or 'VEHICLE_ID sha256:<hex>' per line")
+    ap.add_argument("--expire-hours", type=float, help="partial uploads untouched this long are removed")
+    ap.add_argument("--hfr-command", help="command the worker runs with the bundle path appended")
+    ap.add_argument("--max-bundle-mb", type=float, help="largest bundle accepted")
+    ap.add_argument("--max-disk-mb", type=float, help="quota for the data folder (0 = disk size)")
+    ap.add_argument("--min-free-mb", type=float, help="free disk kept in reserve")
+    ap.add_argument("--no-worker", dest="worker", action="store_const", const=False,
+                    help="do not start the worker (run `python -m rover.upload.worker` elsewhere)")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    return ap
+
+
+def config_from_args(args: argparse.Namespace) -> IngestConfig:
+    data = dict(load_yaml(args.config) or {}) if args.config else {}
+    for key in ("data", "host", "port", "tokens", "expire_hours", "hfr_command", "max_bundle_mb",
+                "max_disk_mb", "min_free_mb", "worker"):
+        value = getattr(args, key)
+        if value is not None:
+            data[key] = str(value) if key in ("data", "tokens") else value
+    return from_dict(IngestConfig, data, source=args.config or "<command line>")
+
+
+def start_worker(cfg: IngestConfig) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "rover.upload.worker", "--data", str(cfg.data),
+                             "--hfr-command", cfg.hfr_command])
+
+
+async def serve(cfg: IngestConfig, tokens: TokenStore) -> None:
+    server = IngestServer(cfg, tokens)
+    runner = web.AppRunner(server.app(), access_log=None)
+    worker = None
+    try:
+        await runner.setup()
+        site = web.TCPSite(runner, cfg.host, cfg.port, reuse_address=True)
+        await site.start()
+        if cfg.worker:
+            worker = start_worker(cfg)
+        port = runner.addresses[0][1] if runner.addresses else cfg.port
+        print(f"rover-ingest: listening on http://{cfg.host}:{port} data={cfg.data}", flush=True)
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, stop.set)
+        await stop.wait()
+    finally:
+        await runner.cleanup()
+        server.close()
+        if worker is not None:
+            worker.terminate()
+            try:
+                worker.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                worker.kill()
+                worker.wait()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        cfg = config_from_args(args)
+        tokens = TokenStore.load(cfg.tokens)
+        asyncio.run(serve(cfg, tokens))
+    except RoverError as e:
+        print(f"rover-ingest: error: {e}", file=sys.stderr)
+        return 1
+    except OSError as e:
+        print(f"rover-ingest: error: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
