@@ -4,8 +4,9 @@ Commands (case and surrounding whitespace ignored): ``start``, ``stop``,
 ``status``, ``help``. A line ends at CR or LF (terminal programs send CR on
 Enter); backspace/DEL edit the line as typed. Anything else gets an
 ``error: ...`` line back and never an exception: unknown commands, bytes that are
-not UTF-8, control characters, lines longer than ``MAX_LINE_BYTES``. ``help`` is
-answered here (the console knows its own commands) and also reported as an event.
+not UTF-8, control characters, lines longer than ``MAX_LINE_BYTES``. Valid
+commands become events whose ``reply`` writes to this console; the daemon answers
+``status`` and ``help`` (``HELP_TEXT`` is the list of commands).
 
 ``SimConsole`` is a pty pair: the daemon opens ``.device_path`` through
 ``ConsoleInput`` exactly like a real port; tests and tools talk on the other end
@@ -151,8 +152,6 @@ class ConsoleInput(OperatorInput):
             shown = command if len(command) <= 40 else command[:40] + "..."
             self._reject(f"unknown command '{shown}' ({', '.join(COMMANDS)})")
             return
-        if command == "help":
-            self.notify(HELP_TEXT)
         event = OperatorEvent(action=command, source="console", t_ns=time.monotonic_ns(), reply=self.notify)
         try:
             self._events.put_nowait(event)

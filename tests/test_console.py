@@ -43,10 +43,13 @@ def test_status_event_replies_to_the_operator(console):
     assert client.read_lines() == ["state RUNNING, frames 42"]
 
 
-def test_help_is_answered_and_reported(console):
+def test_help_is_an_event_the_daemon_answers(console):
     client, con = console
     client.send("help")
-    assert [e.action for e in wait_events(con)] == ["help"]
+    (event,) = wait_events(con)
+    assert event.action == "help"
+    assert client.read_lines(timeout_s=0.1) == []
+    event.reply(HELP_TEXT)
     assert client.read_lines() == [HELP_TEXT]
 
 
