@@ -1,0 +1,353 @@
+"""The stitching pipeline, one frame at a time (issue 3):
+
+    enhance -> undistort + rectify -> register -> blend -> adjust -> georef
+
+:class:`Stitcher` is used on board (``vision.onboard``) and offline (``rover stitch``); both
+feed it frames with their odometry distance. Outputs are the ``strip/`` files of docs/strip.md.
+Frames that cannot be used are skipped or placed by odometry and always flagged.
+"""
+from __future__ import annotations
+
+import csv
+import math
+import os
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from rover.config import StitchConfig
+from rover.errors import VisionError
+from vision import georef
+from vision.blend import BlendParams, FrontierBlender
+from vision.bundle_adjust import Link, adjust_window
+from vision.camera_model import CameraModel
+from vision.enhance import EnhanceParams, enhance
+from vision.rectify import Rectifier
+from vision.register import Features, Registrar, RegisterParams, apply_h
+from vision.strip_store import STRIP_DIR, StripStore
+from vision.types import StripStretch
+
+PLACEMENT_COLUMNS = ["index", "t_ns"] + [f"h{r}{c}" for r in range(3) for c in range(3)] + \
+                    ["inliers", "fallback", "painted", "reason"]
+DebugHook = Callable[[str, int, np.ndarray], None]     # (stage, frame index, image)
+
+
+@dataclass
+class Placement:
+    index: int
+    t_ns: int
+    H: np.ndarray | None         # frame BEV px -> strip px; None when skipped
+    inliers: int = 0
+    fallback: bool = False
+    painted: bool = False
+    reason: str = ""
+
+
+@dataclass
+class _Ref:
+    """The last frame the chain stands on."""
+    index: int
+    t_ns: int
+    odo_m: float
+    heading_rad: float
+    H: np.ndarray
+    features: Features
+
+
+@dataclass
+class _Win:
+    index: int
+    t_s: float
+    H: np.ndarray
+    links: list = field(default_factory=list)    # (older index, src, dst)
+
+
+def quality_problem(gray: np.ndarray) -> str:
+    """Why a frame is unusable for painting and registration, or '' when it is fine."""
+    small = gray[::4, ::4]
+    if float(small.std()) < 4.0:
+        return "blank frame (no texture)"
+    if float(((small >= 250) | (small <= 5)).mean()) > 0.6:
+        return "over- or under-exposed frame"
+    return ""
+
+
+def sharpness(gray: np.ndarray) -> float:
+    return float(cv2.Laplacian(gray[::2, ::2], cv2.CV_32F).var())
+
+
+class Stitcher:
+    def __init__(self, cfg: StitchConfig, camera: CameraModel, bundle_dir: str | Path,
+                 on_stretch: Callable[[StripStretch], None] | None = None,
+                 on_seam: Callable[[Placement], None] | None = None,
+                 debug: DebugHook | None = None, strip_dirname: str = STRIP_DIR):
+        self.cfg = cfg
+        self.camera = camera
+        self.rect = Rectifier(camera, cfg.mm_per_px, cfg.footprint_far_m, cfg.half_width_m)
+        self.enhance_params = EnhanceParams(cfg.enhance_sigma_px, cfg.enhance_sharpen)
+        px_per_mm = 1.0 / cfg.mm_per_px
+        self.registrar = Registrar(RegisterParams(
+            scale=cfg.register_scale, n_features=cfg.sift_features, min_inliers=cfg.min_inliers,
+            search_radius_px=max(20.0, 1.6 * cfg.max_disagreement_mm * px_per_mm),
+            max_disagreement_px=cfg.max_disagreement_mm * px_per_mm))
+        self.store = StripStore.create(bundle_dir, cfg.mm_per_px, cfg.tile_px, cfg.cache_tiles, strip_dirname)
+        self.blender = FrontierBlender(self.store, BlendParams(cfg.blend_sigma_px, cfg.pyramid_levels))
+        self.on_stretch, self.on_seam, self.debug = on_stretch, on_seam, debug
+        s = cfg.mm_per_px / 1000.0
+        fp = self.rect.footprint
+        c0 = int(round((max(cfg.paint_near_m, fp.x_near_m) - fp.x_near_m) / s))
+        c1 = int(round((min(cfg.paint_far_m, fp.x_far_m) - fp.x_near_m) / s))
+        if c1 - c0 < 10:
+            raise VisionError(f"paint window {cfg.paint_near_m}-{cfg.paint_far_m} m is outside the footprint "
+                              f"{fp.x_near_m:.3f}-{fp.x_far_m:.3f} m")
+        self.paint_cols = (c0, c1)
+        self.centre_px = (self.rect.width / 2, self.rect.height / 2)
+        # strip px = BEV px of frame 0 shifted so the run origin sits at strip (0, 0)
+        o = self.rect.origin_bev
+        self.H0 = np.array([[1.0, 0, -o[0]], [0, 1.0, -o[1]], [0, 0, 1.0]])
+        self._ref: _Ref | None = None
+        self._last_t_ns: int | None = None
+        self._last_index: int | None = None
+        self._odo_k = 1.0                                    # strip px per odometry px, learnt
+        self._sharp = deque(maxlen=30)
+        self._resid = deque(maxlen=30)
+        self._window: deque[_Win] = deque(maxlen=cfg.ba_window)
+        self._traj: list[tuple[int, int, float, float]] = []   # index, t_ns, u, v (strip px)
+        self._odo_first: float | None = None
+        self._odo_last = 0.0
+        self._frontier_u: float | None = None
+        self._stretch_u: int | None = None
+        self._stretch_count = 0
+        self._n = 0
+        self.counts = {"frames": 0, "placed": 0, "painted": 0, "fallback": 0, "skipped": 0, "seams": 0}
+        self.scale = georef.ScaleEstimate(1.0, 0.0, 0.0, 0.0)
+        self._pl_path = self.store.root / "placements.csv"
+        self._pl_fh = self._pl_path.open("w", newline="")
+        self._pl_csv = csv.writer(self._pl_fh)
+        self._pl_csv.writerow(PLACEMENT_COLUMNS)
+        self._pl_fh.flush()
+        self._closed = False
+
+    # ---- the table of contents ----------------------------------------------
+    def add(self, index: int, t_ns: int, image: np.ndarray | None, odo_distance_m: float,
+            heading_rad: float = 0.0, problem: str = "") -> Placement:
+        """Stitch one frame. ``image`` None (with ``problem``) records a skipped frame."""
+        if self._closed:
+            raise VisionError("stitcher is closed")
+        self.counts["frames"] += 1
+        if image is None:
+            return self._record(Placement(index, t_ns, None, reason=problem or "no image"))
+        if self._last_t_ns is not None and t_ns <= self._last_t_ns:
+            return self._record(Placement(index, t_ns, None, reason=f"timestamp out of order ({t_ns} after {self._last_t_ns})"))
+        if image.shape[:2] != (self.camera.height, self.camera.width):
+            return self._record(Placement(index, t_ns, None, reason=f"frame size {image.shape[1]}x{image.shape[0]} "
+                                          f"differs from camera.yaml {self.camera.width}x{self.camera.height}"))
+        note = ""
+        if self._last_index is not None and index != self._last_index + 1:
+            note = f"gap of {index - self._last_index - 1} frame(s) before this one; "
+        self._last_t_ns, self._last_index = t_ns, index
+        if self._odo_first is None:
+            self._odo_first = odo_distance_m
+        self._odo_last = odo_distance_m
+
+        enhanced = enhance(image, self.enhance_params)                       # 1 enhance
+        bev = self.rect.warp(enhanced)                                       # 2+3 undistort + rectify
+        gray = cv2.cvtColor(bev, cv2.COLOR_BGR2GRAY)
+        self._hook("bev", index, bev)
+        problem = quality_problem(gray)
+        sharp = sharpness(gray) if not problem else 0.0
+        if not problem and len(self._sharp) >= 5 and sharp < 0.3 * float(np.median(self._sharp)):
+            problem = "motion blur (sharpness {:.0f} vs median {:.0f})".format(sharp, float(np.median(self._sharp)))
+        if not problem:
+            self._sharp.append(sharp)
+        feats = self.registrar.detect(gray) if not problem else None
+        pl = self._place(index, t_ns, odo_distance_m, heading_rad, feats, problem, note)   # 4 register
+        if pl.H is not None and not problem:
+            self._paint(pl, bev)                                             # 5 blend
+        self._n += 1
+        if self.cfg.ba_every and self._n % self.cfg.ba_every == 0:
+            self._adjust()                                                   # 6 adjust
+        self._record(pl)
+        if self._n % self.cfg.flush_every == 0:
+            self.flush()                                                     # 7 georef + persist
+        return pl
+
+    # ---- steps ------------------------------------------------------------------
+    def _hook(self, stage: str, index: int, img: np.ndarray) -> None:
+        if self.debug is not None:
+            self.debug(stage, index, img)
+
+    def _predicted(self, ref: _Ref, odo_m: float, heading_rad: float) -> np.ndarray:
+        """Odometry-predicted motion new BEV px -> ref BEV px."""
+        d = (odo_m - ref.odo_m) * self._odo_k
+        dphi = heading_rad - ref.heading_rad
+        M = np.array([[math.cos(dphi), -math.sin(dphi), d * math.cos(dphi / 2)],
+                      [math.sin(dphi), math.cos(dphi), d * math.sin(dphi / 2)], [0, 0, 1.0]])
+        return self.rect.ground_to_bev @ M @ self.rect.bev_to_ground
+
+    def _place(self, index, t_ns, odo_m, heading_rad, feats, problem, note) -> Placement:
+        ref = self._ref
+        if ref is None:
+            if feats is None:
+                return Placement(index, t_ns, None, reason=note + (problem or "no features") + "; waiting for a usable first frame")
+            H = self.H0.copy()
+            self._ref = _Ref(index, t_ns, odo_m, heading_rad, H, feats)
+            self._window.append(_Win(index, t_ns * 1e-9, H))
+            return Placement(index, t_ns, H, inliers=len(feats.xy))
+        pred = self._predicted(ref, odo_m, heading_rad)
+        if feats is None:
+            pl = Placement(index, t_ns, ref.H @ pred, fallback=True, reason=note + problem)
+            return pl
+        reg = self.registrar.register(feats, ref.features, pred, self.centre_px)
+        if reg.ok:
+            T, reason, fallback = reg.rigid, note.rstrip("; "), False
+            d_odo = (odo_m - ref.odo_m) * 1000.0 / self.cfg.mm_per_px
+            if d_odo > 5:   # learn the odometry scale error, so the search window stays tight
+                moved = float(np.linalg.norm(apply_h(T, np.array([self.centre_px])) - np.array([self.centre_px])))
+                self._odo_k = float(np.clip(0.9 * self._odo_k + 0.1 * moved / d_odo, 0.9, 1.1))
+        else:
+            T, reason, fallback = pred, note + "registration rejected: " + reg.reason, True
+        H = ref.H @ T
+        H /= H[2, 2]
+        win = _Win(index, t_ns * 1e-9, H)
+        if reg.ok:
+            sel = np.linspace(0, len(reg.src) - 1, min(len(reg.src), 60)).astype(int)
+            win.links.append((ref.index, reg.src[sel], reg.dst[sel]))
+        self._window.append(win)
+        self._ref = _Ref(index, t_ns, odo_m, heading_rad, H, feats)
+        return Placement(index, t_ns, H, inliers=reg.inliers, fallback=fallback, reason=reason)
+
+    def _paint(self, pl: Placement, bev: np.ndarray) -> None:
+        c0, c1 = self.paint_cols
+        u_min = None if self._frontier_u is None else self._frontier_u - 4 * self.cfg.blend_sigma_px - 4
+        res = self.blender.paint(bev, pl.H, self.paint_cols, u_min)
+        if res.bbox is None:
+            return
+        pl.painted = True
+        far = apply_h(pl.H, np.array([[c1, 0], [c1, self.rect.height - 1]], dtype=np.float64))[:, 0].min()
+        self._frontier_u = far if self._frontier_u is None else max(self._frontier_u, far)
+        if np.isfinite(res.seam_residual):
+            med = float(np.median(self._resid)) if len(self._resid) >= 5 else None
+            if med is not None and res.seam_residual > max(12.0, 2.5 * med):
+                pl.fallback = True
+                pl.reason = (pl.reason + "; " if pl.reason else "") + \
+                    f"photometric step at seam ({res.seam_residual:.0f} vs median {med:.0f}: shadow or occluder?)"
+            else:
+                self._resid.append(res.seam_residual)
+        near = apply_h(pl.H, np.array([[c0, 0], [c0, self.rect.height - 1]], dtype=np.float64))[:, 0].min()
+        self._emit_stretches(int(math.floor(near)) - 2, pl.t_ns)
+
+    def _adjust(self) -> None:
+        win = list(self._window)
+        if len(win) < 3:
+            return
+        pos = {w.index: k for k, w in enumerate(win)}
+        links = [Link(k, pos[j], src, dst) for k, w in enumerate(win) for (j, src, dst) in w.links if j in pos]
+        if not links:
+            return
+        poses = adjust_window([w.H for w in win], np.array([w.t_s for w in win]), links, self.cfg.ba_smoothness)
+        for w, P in zip(win, poses):
+            w.H = P
+        if self._ref is not None and self._ref.index == win[-1].index:
+            self._ref.H = poses[-1]
+        # trajectory points of adjusted frames follow their poses
+        adjusted = {w.index: w.H for w in win}
+        for k in range(len(self._traj) - 1, max(-1, len(self._traj) - len(win) - 1), -1):
+            idx, t, _, _ = self._traj[k]
+            if idx in adjusted:
+                u, v = apply_h(adjusted[idx], self.rect.origin_bev[None, :2])[0]
+                self._traj[k] = (idx, t, float(u), float(v))
+
+    def _emit_stretches(self, done_u: int, t_ns: int, final: bool = False) -> None:
+        if self.on_stretch is None:
+            return
+        u0, v0, u1, v1 = self.store.extent
+        start = u0 if self._stretch_u is None else self._stretch_u
+        while True:
+            end = min(start + self.cfg.stretch_px, done_u) if not final else min(start + self.cfg.stretch_px, u1)
+            if end <= start or (not final and end - start < self.cfg.stretch_px):
+                break
+            img, valid = self.store.read_region(start, v0, end, v1)
+            self.on_stretch(StripStretch(self._stretch_count, start, v0, img, valid, self.cfg.mm_per_px,
+                                         self.store.pixel_to_run, t_ns))
+            self._stretch_count += 1
+            start = end
+        self._stretch_u = start
+
+    def _record(self, pl: Placement) -> Placement:
+        if pl.H is None:
+            self.counts["skipped"] += 1
+            hs = [""] * 9
+        else:
+            self.counts["placed"] += 1
+            hs = [f"{v:.9g}" for v in pl.H.ravel()]
+            u, v = apply_h(pl.H, self.rect.origin_bev[None, :2])[0]
+            self._traj.append((pl.index, pl.t_ns, float(u), float(v)))
+        self.counts["painted"] += int(pl.painted)
+        self.counts["fallback"] += int(pl.fallback)
+        if pl.fallback or pl.H is None:
+            self.counts["seams"] += 1
+            if self.on_seam is not None:
+                self.on_seam(pl)
+        self._pl_csv.writerow([pl.index, pl.t_ns, *hs, pl.inliers, int(pl.fallback), int(pl.painted), pl.reason])
+        self._pl_fh.flush()
+        return pl
+
+    # ---- georef + persistence ---------------------------------------------------------
+    def _georef(self) -> None:
+        s = self.cfg.mm_per_px / 1000.0
+        pts = np.array([(u * s, -v * s) for _, _, u, v in self._traj]) if self._traj else np.zeros((0, 2))
+        odo = (self._odo_last - self._odo_first) if self._odo_first is not None else 0.0
+        self.scale = georef.fuse_scale(georef.path_length(pts), odo, self.cfg.odometry_scale_sigma,
+                                       self.cfg.bev_scale_sigma)
+        self.store.set_mapping(georef.mapping_for(self.cfg.mm_per_px, self.scale, self.store.extent[2]))
+
+    def trajectory_m(self) -> np.ndarray:
+        """(N, 4): index, t_ns, x_m, y_m of every placed frame in the run frame."""
+        if not self._traj:
+            return np.zeros((0, 4))
+        arr = np.array(self._traj, dtype=np.float64)
+        xy = self.store.pixel_to_run(arr[:, 2:4])
+        return np.concatenate([arr[:, :2], xy], axis=1)
+
+    def flush(self) -> None:
+        self._georef()
+        self.store.info = {"counts": dict(self.counts), "scale": self.scale.to_dict(),
+                           "footprint": vars(self.rect.footprint), "bev_size": [self.rect.width, self.rect.height],
+                           "paint_cols": list(self.paint_cols)}
+        self.store.flush()
+        tmp = self.store.root / ".trajectory.csv.tmp"
+        with tmp.open("w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["index", "t_ns", "x_m", "y_m"])
+            for idx, t, x, y in self._traj_rows():
+                w.writerow([idx, t, f"{x:.6f}", f"{y:.6f}"])
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, self.store.root / "trajectory.csv")
+
+    def _traj_rows(self):
+        for row in self.trajectory_m():
+            yield int(row[0]), int(row[1]), float(row[2]), float(row[3])
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.flush()
+            if self.store.extent[2] > self.store.extent[0]:
+                self._emit_stretches(self.store.extent[2], self._last_t_ns or 0, final=True)
+        finally:
+            self.store.close()
+            self._pl_fh.close()
+
+    def __enter__(self) -> "Stitcher":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
