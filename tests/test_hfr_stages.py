@@ -1,0 +1,154 @@
+"""Each HFR stage on synthetic pavement with a crack of known geometry."""
+import numpy as np
+import pytest
+
+from rover.configschema import from_dict, load
+from rover.errors import ConfigError, VisionError
+from vision import metrics as M
+from vision.hfr import morphology, watershed
+from vision.hfr.membership import MembershipParams, geometry, membership
+from vision.hfr.refine import HfrConfig, grey, load_hfr_config, refine
+from vision.hfr.seeds import Instance, SeedParams, merge_instances, seeds_from_mask
+from vision.hfr.windows import WindowParams, local_statistics, place_windows
+
+from hfr_synth import coarse_seed, scene
+
+
+def _stages(img, seed, cfg=None):
+    cfg = cfg or HfrConfig()
+    phi = grey(img, cfg.smooth_sigma_px)
+    geo = geometry(phi, cfg.membership)
+    land = watershed.directional_gradient(geo.gx, geo.gy, geo.theta)
+    stats = local_statistics(phi, seed, land, cfg.windows)
+    return phi, geo, land, stats, membership(phi, stats, geo, cfg.membership)
+
+
+def test_merge_instances_weights_confidence_and_drops_low_ones():
+    a = np.zeros((20, 20), bool)
+    a[5:10, 2:18] = True
+    low = Instance(0, 0, np.ones((20, 20), bool), 0.2)      # below 0.3: never seeds
+    hi = Instance(0, 0, a, 0.9)
+    seed, conf = merge_instances([low, hi], (20, 20), SeedParams(min_area_px=0))
+    assert (seed == a).all()
+    assert conf[7, 7] == pytest.approx(0.9)
+    # a confident instance disagreeing with a weak one wins where they overlap
+    b = Instance(0, 0, ~a, 0.35)
+    seed, _ = merge_instances([hi, b], (20, 20), SeedParams(min_area_px=0))
+    assert seed[7, 7] and not seed[0, 0]          # 0.35 * 0.35/1.25 share < 0.3
+    # crops off the image edge are clipped, not an error
+    seed, _ = merge_instances([Instance(15, 15, np.ones((10, 10), bool), 0.8)], (20, 20), SeedParams(min_area_px=0))
+    assert seed.sum() == 25
+
+
+def test_windows_move_toward_the_crack_boundary():
+    img, truth = scene()
+    seed = np.roll(truth, 6, axis=0)                           # seed 6 px below the crack
+    phi, geo, land, _, _ = _stages(img, truth)
+    fixed = place_windows(seed, land, WindowParams(search_px=0))
+    moved = place_windows(seed, land, WindowParams(search_px=6))
+    def truth_in(wins):
+        return sum(truth[y0:y1, x0:x1].sum() for x0, y0, x1, y1 in wins)
+    assert truth_in(moved) > truth_in(fixed)
+
+
+def test_local_statistics_measure_crack_and_background():
+    img, truth = scene(depth=60)
+    _, _, _, stats, _ = _stages(img, coarse_seed(truth, gap=None))
+    inside = stats.roi & truth
+    assert stats.roi.any() and inside.sum() > 0.9 * truth.sum()
+    assert (stats.background[inside] - stats.crack_mean[inside]).mean() > 25
+    assert stats.roi.mean() < 0.6                             # windows stay near the seed
+
+
+def test_membership_higher_on_crack_than_background():
+    img, truth = scene()
+    _, _, _, stats, mem = _stages(img, coarse_seed(truth, gap=None))
+    band = stats.roi & ~truth
+    for w in (mem.lambda1, mem.lambda2):
+        p = mem.p(w)
+        assert p[truth & stats.roi].mean() > 0.6 > p[band].mean()
+    assert ((mem.lambda1 >= 0) & (mem.lambda1 <= 1)).all()
+
+
+def test_dilation_raises_recall_erosion_raises_precision():
+    img, truth = scene()
+    thin = truth.copy()
+    thin[:, 136:164] = False                                   # seed missing a piece
+    cfg = HfrConfig()
+    cfg.morphology.grow_steps = 40
+    _, _, _, stats, mem = _stages(img, thin, cfg)
+    c1 = morphology.dilate_phase(thin, mem, stats.roi, cfg.morphology)
+    assert (c1 >= thin).all()
+    assert M.pixel_scores(c1, truth)["recall"] > M.pixel_scores(thin, truth)["recall"] + 0.03
+    gap = truth[:, 136:164]
+    assert (c1[:, 136:164] & gap).sum() > 0.4 * gap.sum()     # the missing piece grows back (window reach)
+    assert M.pixel_scores(c1, truth)["precision"] > 0.9       # and nothing else did
+    fat = coarse_seed(truth, gap=None)
+    _, _, _, stats, mem = _stages(img, fat, cfg)
+    c2, _ = morphology.erode_phase(fat, mem, cfg.morphology)
+    assert (c2 <= fat).all()
+    assert M.pixel_scores(c2, truth)["precision"] > M.pixel_scores(fat, truth)["precision"] + 0.3
+
+
+def test_entropy_feedback_tightens_pruning_on_chaos():
+    rng = np.random.default_rng(1)
+    img = rng.integers(60, 200, (120, 160), dtype=np.uint8)   # pure noise: no crack anywhere
+    seed = np.zeros((120, 160), bool)
+    seed[40:80, 20:140] = True
+    cfg = HfrConfig()
+    cfg.morphology.max_entropy_bits = 1.0
+    _, _, _, _, mem = _stages(img, seed, cfg)
+    c2, k2 = morphology.erode_phase(seed, mem, cfg.morphology)
+    assert k2 > cfg.morphology.k2
+    cfg.morphology.max_entropy_bits = 20.0                   # feedback off
+    c2_loose, k2_off = morphology.erode_phase(seed, mem, cfg.morphology)
+    assert k2_off == cfg.morphology.k2 and c2.sum() < c2_loose.sum()
+
+
+def test_watershed_finds_the_crack_edges_between_markers():
+    img, truth = scene(width_px=5, depth=70)
+    core = M.skeletonize(truth)
+    band = coarse_seed(truth, grow_px=6, gap=None)
+    _, geo, land, _, _ = _stages(img, band)
+    out = watershed.flood(core, band, land)
+    assert (out <= band).all() and (out >= core).all()
+    assert M.pixel_scores(out, truth)["iou"] > 0.7
+    assert not watershed.flood(np.zeros_like(core), band, land).any()
+
+
+def test_full_refinement_beats_the_coarse_seed():
+    img, truth = scene()
+    seed = coarse_seed(truth)
+    r = refine(img, seed, HfrConfig())
+    before, after = M.pixel_scores(seed, truth), M.pixel_scores(r.mask, truth)
+    assert after["f1"] > before["f1"] + 0.2
+    assert after["iou"] > before["iou"] + 0.2
+    for stages in ("dilation", "erosion"):
+        assert refine(img, seed, HfrConfig(), stages).mask.any()
+
+
+def test_refine_bad_input_and_empty_seed():
+    img, truth = scene()
+    with pytest.raises(VisionError, match="shape"):
+        refine(img, truth[:10])
+    with pytest.raises(VisionError, match="channels"):
+        refine(np.zeros((10, 10, 2), np.uint8), np.zeros((10, 10), bool))
+    with pytest.raises(VisionError, match="shape"):
+        refine(np.zeros((2, 10, 10, 3), np.uint8), np.zeros((10, 10), bool))
+    r = refine(img, np.zeros(truth.shape, bool))
+    assert not r.mask.any()
+    bgra = np.dstack([img, np.full(truth.shape, 255, np.uint8)])
+    assert refine(bgra, coarse_seed(truth)).mask.any()
+    s, _ = seeds_from_mask(truth.astype(np.uint8) * 255)
+    assert s.sum() == truth.sum()
+
+
+def test_config_validated_and_calibrated_file_loads(tmp_path):
+    with pytest.raises(ConfigError, match="k2"):
+        from_dict(HfrConfig, {"morphology": {"k1": 0.6, "k2": 0.5}}, source="x.yaml")
+    p = tmp_path / "hfr.yaml"
+    p.write_text("morphology:\n  k3: 1\n")
+    with pytest.raises(ConfigError, match=r"hfr.yaml.*morphology.k3"):
+        load(HfrConfig, p)
+    cfg = load_hfr_config()
+    assert cfg.morphology.k2 > cfg.morphology.k1

@@ -1,0 +1,90 @@
+"""The HFR pipeline on one image: seeds -> windows -> membership -> dilate/erode -> watershed.
+
+``refine(image_bgr, seed, cfg)`` returns the refined mask and every intermediate set.
+``stages`` selects the ablations of the method's Tables 7 and 8: ``dilation`` stops at C1,
+``erosion`` prunes the seeds directly (no growth, no watershed), ``full`` runs everything.
+The calibrated parameters ship in ``vision/hfr/calibrated.yaml`` (tools/calibrate_hfr.py).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from rover.configschema import load, opt
+from rover.errors import VisionError
+from vision.hfr.membership import MembershipParams, geometry, membership
+from vision.hfr.morphology import MorphologyParams, dilate_phase, erode_phase
+from vision.hfr.seeds import SeedParams
+from vision.hfr.watershed import WatershedParams, directional_gradient, flood
+from vision.hfr.windows import WindowParams, local_statistics
+
+CALIBRATED = Path(__file__).with_name("calibrated.yaml")
+Stages = Literal["dilation", "erosion", "full"]
+
+
+@dataclass
+class HfrConfig:
+    smooth_sigma_px: float = opt(0.7, min=0.0, max=5.0, help="Gaussian denoising of the grey image first")
+    seeds: SeedParams = field(default_factory=SeedParams)
+    windows: WindowParams = field(default_factory=WindowParams)
+    membership: MembershipParams = field(default_factory=MembershipParams)
+    morphology: MorphologyParams = field(default_factory=MorphologyParams)
+    watershed: WatershedParams = field(default_factory=WatershedParams)
+
+
+def load_hfr_config(path: str | Path | None = None) -> HfrConfig:
+    """The shipped calibrated parameters, or those of ``path``; ConfigError names the file."""
+    p = Path(path) if path is not None else CALIBRATED
+    if path is None and not p.exists():
+        return HfrConfig()
+    return load(HfrConfig, p)
+
+
+@dataclass
+class Refined:
+    mask: np.ndarray          # bool, the result of the selected stages
+    c0: np.ndarray            # seeds
+    c1: np.ndarray            # after dilation
+    c2: np.ndarray            # after erosion
+    k2_used: float            # after the entropy feedback
+
+
+def grey(image_bgr: np.ndarray, smooth_sigma_px: float) -> np.ndarray:
+    img = np.asarray(image_bgr)
+    if img.ndim == 3:
+        if img.shape[2] not in (3, 4):
+            raise VisionError(f"expected a BGR image, got {img.shape[2]} channels")
+        img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2GRAY)
+    elif img.ndim != 2:
+        raise VisionError(f"expected an image, got an array of shape {img.shape}")
+    phi = img.astype(np.float32)
+    return cv2.GaussianBlur(phi, (0, 0), smooth_sigma_px) if smooth_sigma_px > 0 else phi
+
+
+def refine(image_bgr: np.ndarray, seed: np.ndarray, cfg: HfrConfig | None = None,
+           stages: Stages = "full") -> Refined:
+    cfg = cfg or HfrConfig()
+    phi = grey(image_bgr, cfg.smooth_sigma_px)
+    seed = np.asarray(seed)
+    if seed.shape[:2] != phi.shape:
+        raise VisionError(f"seed mask shape {seed.shape[:2]} differs from image shape {phi.shape}")
+    c0 = seed.astype(bool) if seed.dtype == bool else seed > 0
+    empty = np.zeros_like(c0)
+    if not c0.any():
+        return Refined(empty, c0, empty, empty, cfg.morphology.k2)
+    geo = geometry(phi, cfg.membership)
+    landscape = directional_gradient(geo.gx, geo.gy, geo.theta)
+    stats = local_statistics(phi, c0, landscape, cfg.windows)
+    mem = membership(phi, stats, geo, cfg.membership)
+    if stages == "erosion":
+        c2, k2 = erode_phase(c0, mem, cfg.morphology)
+        return Refined(c2, c0, c0, c2, k2)
+    c1 = dilate_phase(c0, mem, stats.roi, cfg.morphology)
+    if stages == "dilation":
+        return Refined(c1, c0, c1, c1, cfg.morphology.k2)
+    c2, k2 = erode_phase(c1, mem, cfg.morphology)
+    return Refined(flood(c2, c1, landscape, cfg.watershed), c0, c1, c2, k2)

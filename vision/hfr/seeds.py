@@ -1,0 +1,77 @@
+"""Stage 1, seeds: detector instances merged into the initial crack mask C0.
+
+Instances are merged by confidence-weighted aggregation: a pixel is a seed when the
+confidence-weighted share of the instances covering it, times their best confidence,
+reaches ``min_confidence`` (0.3, the method's value). Instances below it never seed.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterable
+
+import cv2
+import numpy as np
+
+from rover.configschema import opt
+
+
+@dataclass
+class SeedParams:
+    min_confidence: float = opt(0.3, min=0.0, max=1.0, help="instances below this confidence never seed")
+    min_area_px: int = opt(12, min=0, max=100000, help="seed components smaller than this are dropped")
+
+
+@dataclass
+class Instance:
+    """One detector instance in image coordinates: a mask crop at (x0, y0)."""
+    x0: int
+    y0: int
+    mask: np.ndarray          # h x w bool (or probability in [0, 1])
+    confidence: float
+
+
+def merge_instances(instances: Iterable[Instance], shape: tuple[int, int],
+                    params: SeedParams | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Seed mask C0 (bool) and per-pixel seed confidence (float32) from instances."""
+    params = params or SeedParams()
+    h, w = shape
+    weighted = np.zeros((h, w), np.float32)
+    weight = np.zeros((h, w), np.float32)
+    best = np.zeros((h, w), np.float32)
+    for inst in instances:
+        c = float(inst.confidence)
+        if c < params.min_confidence:
+            continue
+        m = np.asarray(inst.mask, np.float32)
+        if m.max(initial=0) > 1:
+            m = m / 255.0
+        y0, x0 = max(inst.y0, 0), max(inst.x0, 0)
+        y1, x1 = min(inst.y0 + m.shape[0], h), min(inst.x0 + m.shape[1], w)
+        if y1 <= y0 or x1 <= x0:
+            continue
+        crop = m[y0 - inst.y0: y1 - inst.y0, x0 - inst.x0: x1 - inst.x0]
+        weighted[y0:y1, x0:x1] += c * crop
+        weight[y0:y1, x0:x1] += c
+        best[y0:y1, x0:x1] = np.maximum(best[y0:y1, x0:x1], c * (crop >= 0.5))
+    share = np.divide(weighted, weight, out=np.zeros_like(weighted), where=weight > 0)
+    conf = share * best
+    seed = drop_small(conf >= params.min_confidence, params.min_area_px)
+    return seed, np.where(seed, conf, 0).astype(np.float32)
+
+
+def seeds_from_mask(mask: np.ndarray, confidence: float = 1.0,
+                    params: SeedParams | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Seeds from a plain 0/255 (or bool) mask, e.g. a detector's semantic output."""
+    m = np.asarray(mask)
+    if m.ndim == 3:
+        m = m[..., 0]
+    return merge_instances([Instance(0, 0, (m > 0), confidence)], m.shape[:2], params)
+
+
+def drop_small(mask: np.ndarray, min_area_px: int) -> np.ndarray:
+    if min_area_px <= 1 or not mask.any():
+        return mask.astype(bool)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    keep = stats[:, cv2.CC_STAT_AREA] >= min_area_px
+    keep[0] = False
+    return keep[lab]
