@@ -100,6 +100,8 @@ def commit_bundle(store: PartialStore, vehicle: str, bundle: str, manifest_sha25
             same = False
         if not same or (delivered_by is not None and delivered_by != vehicle):
             raise Refused(409, f"a different bundle named {bundle} was already delivered")
+        for u in store.of_bundle(vehicle, bundle):      # a re-send after lost client state
+            store.delete(u)
         return CommitResult(bundle, vehicle, manifest_sha256, rehash_delivered(target), already_delivered=True)
 
     uploads = store.of_bundle(vehicle, bundle)

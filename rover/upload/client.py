@@ -47,7 +47,8 @@ class UploadStats:
 
     @property
     def bytes_resent(self) -> int:
-        return max(0, self.bytes_sent - self.bytes_acked)
+        """Bytes sent beyond what this process had to deliver (meaningful once delivered)."""
+        return max(0, self.bytes_sent - (self.bytes_total - self.bytes_already_on_server))
 
 
 def manifest_files(bundle: Path) -> tuple[bytes, dict[str, dict]]:
@@ -116,6 +117,8 @@ class BundleUploader:
         async with aiohttp.ClientSession(headers=headers, timeout=timeout) as http:
             self._open_bar()
             try:
+                if not st.files and not await self._retrying(self._commit, http, st, files, True):
+                    return st               # the server already holds this very bundle (state was lost)
                 for _round in range(3):
                     for rel in order:
                         await self._retrying(self._send_file, http, st, rel, sizes[rel])
@@ -250,12 +253,16 @@ class BundleUploader:
             yield bytes(piece)
 
     # ---- commit --------------------------------------------------------------
-    async def _commit(self, http: aiohttp.ClientSession, st: UploadState, files: dict[str, dict]) -> list[str]:
+    async def _commit(self, http: aiohttp.ClientSession, st: UploadState, files: dict[str, dict],
+                      probe: bool = False) -> list[str]:
+        """Ask the server to verify and publish; the files it still misses (empty = delivered)."""
         url = urljoin(self.server_url, f"bundles/{self.bundle.name}/commit")
         async with http.post(url, json={"manifest_sha256": st.manifest_sha256}) as resp:
             text = await resp.text()
             if resp.status == 409:
                 body = _json_or_empty(text)
+                if probe and (body.get("missing") or body.get("mismatched")):
+                    return ["*"]
                 if body.get("mismatched"):
                     raise UploadError(f"{self.bundle.name}: the server received files that do not match the "
                                       f"manifest: {', '.join(body['mismatched'][:5])} (run `rover bundle check`)")
