@@ -113,3 +113,18 @@ def test_sync_split_across_reads_is_kept():
     assert d.pending == 1
     assert d.feed(frame[1:]) == [Packet(5, Cmd.STOP)]
     assert d.dropped_bytes == 2
+
+
+def test_examples_in_the_protocol_document():
+    from pathlib import Path
+
+    from drivers.motor_protocol import NackCode, Status, ack_payload, nack_payload
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "motor-protocol.md").read_text()
+    frames = [encode(7, Cmd.SET_SPEED, speed_payload(0.5)),
+              encode(7, Cmd.ACK, ack_payload(Cmd.SET_SPEED, Status.MOTORS_ENABLED)),
+              encode(8, Cmd.GET_ODOMETRY),
+              encode(8, Cmd.ODOMETRY, odometry_payload(0.5, 12.25, Status.MOTORS_ENABLED)),
+              encode(9, Cmd.NACK, nack_payload(0x42, NackCode.UNKNOWN_COMMAND))]
+    for f in frames:
+        assert f.hex(" ") in doc
