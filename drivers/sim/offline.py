@@ -1,0 +1,135 @@
+"""Render a simulated drive straight into a minimal bundle, as fast as rendering allows.
+
+No daemon, no sleeping: a virtual clock steps from frame to frame. The bundle has what
+docs/bundle.md calls minimal (``frames/``, ``frames.csv``, ``speed.csv``, ``camera.yaml``)
+plus the simulator's ground truth in ``sim/`` (docs/simulator.md). ``speed.csv`` is
+odometry as a controller would report it, with the configured scale bias and noise, at
+about 20 Hz: it is never the truth.
+
+    python -m drivers.sim.offline --distance 10 --out DIR [--config YAML] [--speed 0.5]
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from drivers.camera_sim import SimCamera
+from drivers.sim.vehicle import SimVehicle
+from rover.config import RoverConfig, load_config
+from rover.errors import BundleError, ConfigError, RoverError
+
+ODOMETRY_HZ = 20.0
+T0_NS = 10_000_000_000_000          # an arbitrary monotonic-clock origin
+
+
+class VirtualClock:
+    """A monotonic_ns stand-in that only moves when told to."""
+
+    def __init__(self, t_ns: int = T0_NS):
+        self.t_ns = int(t_ns)
+
+    def __call__(self) -> int:
+        return self.t_ns
+
+
+class Odometer:
+    """Wheel odometry of the simulated controller: scale bias, speed noise, integrated distance."""
+
+    def __init__(self, bias: float, noise_mps: float, seed: int):
+        self.bias = bias
+        self.noise = noise_mps
+        self._rng = np.random.default_rng([seed, 8080])
+        self.distance_m = 0.0
+        self._t_ns: int | None = None
+
+    def sample(self, t_ns: int, true_speed_mps: float) -> tuple[float, float]:
+        v = true_speed_mps * (1.0 + self.bias)
+        if true_speed_mps != 0.0:
+            v += float(self._rng.normal(0.0, self.noise))
+        if self._t_ns is not None:
+            self.distance_m += v * (t_ns - self._t_ns) * 1e-9
+        self._t_ns = t_ns
+        return v, self.distance_m
+
+
+def render_bundle(cfg: RoverConfig, out_dir: str | Path, distance_m: float, speed_mps: float = 0.5) -> Path:
+    """Drive ``distance_m`` (true path length) at ``speed_mps`` and write the bundle ``out_dir``."""
+    out = Path(out_dir)
+    if distance_m <= 0:
+        raise ConfigError(f"distance {distance_m} m: must be positive")
+    usable = cfg.sim.road.length_m - 1.5
+    if distance_m > usable:
+        raise ConfigError(f"key 'sim.road.length_m': a {distance_m} m drive needs a road of at least "
+                          f"{distance_m + 1.5:.1f} m, the road is {cfg.sim.road.length_m} m")
+    if out.exists() and any(out.iterdir()):
+        raise BundleError(f"{out}: exists and is not empty; refusing to overwrite a bundle")
+    (out / "frames").mkdir(parents=True, exist_ok=True)
+    cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, truth_dir=out / "sim"))
+    clock = VirtualClock()
+    vehicle = SimVehicle(cfg.sim.motor, seed=cfg.sim.road.seed, clock=clock,
+                         max_length_m=cfg.sim.road.length_m)
+    odo = Odometer(cfg.sim.motor.odometry_scale_bias, cfg.sim.motor.odometry_noise_mps, cfg.sim.road.seed)
+    quality = [cv2.IMWRITE_JPEG_QUALITY, cfg.camera.jpeg_quality]
+    period_ns = int(round(1e9 / cfg.camera.fps))
+    odo_period_ns = int(round(1e9 / ODOMETRY_HZ))
+    with SimCamera(cfg, vehicle, clock=clock, pace=False) as cam, \
+            (out / "frames.csv").open("w", newline="") as ffh, (out / "speed.csv").open("w", newline="") as sfh:
+        cam.camera_model().save(out / "camera.yaml")
+        fcsv, scsv = csv.writer(ffh), csv.writer(sfh)
+        fcsv.writerow(["index", "t_ns", "file", "seq", "exposure_us", "analogue_gain"])
+        scsv.writerow(["t_ns", "speed_mps", "distance_m"])
+        cam.start()
+        vehicle.command_speed(speed_mps)
+        t_odo = clock.t_ns
+        index = 0
+        while True:
+            t_frame = T0_NS + index * period_ns
+            while t_odo <= t_frame:                       # odometry replies up to this frame
+                clock.t_ns = t_odo
+                v, d = odo.sample(t_odo, vehicle.state_at(t_odo).speed_mps)
+                scsv.writerow([t_odo, f"{v:.5f}", f"{d:.5f}"])
+                t_odo += odo_period_ns
+            clock.t_ns = t_frame
+            if vehicle.state_at(t_frame).distance_m >= distance_m:
+                break
+            frame = cam.capture(timeout_s=cfg.camera.stall_timeout_s)
+            name = f"frames/{index:06d}.jpg"
+            ok, buf = cv2.imencode(".jpg", frame.image, quality)
+            if not ok:
+                raise BundleError(f"{out / name}: JPEG encoding failed")
+            tmp = out / "frames" / f".{index:06d}.jpg.tmp"
+            tmp.write_bytes(buf.tobytes())
+            tmp.replace(out / name)
+            fcsv.writerow([index, frame.t_ns, name, frame.seq, int(frame.exposure_us), frame.analogue_gain])
+            index += 1
+        ffh.flush()
+        sfh.flush()
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m drivers.sim.offline",
+                                 description="Render a simulated drive into a minimal bundle with ground truth")
+    ap.add_argument("--distance", type=float, required=True, help="true distance to drive, m")
+    ap.add_argument("--out", type=Path, required=True, help="bundle folder to create")
+    ap.add_argument("--config", type=Path, default=None, help="rover YAML (default: built-in defaults)")
+    ap.add_argument("--speed", type=float, default=0.5, help="driving speed, m/s")
+    args = ap.parse_args(argv)
+    try:
+        cfg = load_config(args.config)
+        path = render_bundle(cfg, args.out, args.distance, args.speed)
+    except RoverError as e:
+        print(f"drivers.sim.offline: error: {e}", file=sys.stderr)
+        return 1
+    print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
