@@ -21,6 +21,8 @@ from rover.errors import HardwareError, MotorLinkLostError, ProtocolError, Seria
 log = logging.getLogger(__name__)
 
 _READ_SLICE_S = 0.005           # serial read granularity while waiting for a reply
+REPLY_LEN_ACK = 9               # frame lengths, docs/motor-protocol.md
+REPLY_LEN_ODOMETRY = 20
 
 
 class MotorCommandRefusedError(ProtocolError):
@@ -125,9 +127,12 @@ class SerialMotorController(MotorController):
 
     def _await_reply(self, seq: int, cmd: Cmd) -> Packet | None:
         deadline = time.monotonic() + self.ack_timeout_s
+        # asking for the whole expected reply lets pyserial return in one wake-up
+        expected = REPLY_LEN_ODOMETRY if cmd == Cmd.GET_ODOMETRY else REPLY_LEN_ACK
         while True:
             try:
-                data = self._ser.read(max(1, self._ser.in_waiting))
+                want = max(1, expected - self._decoder.pending, self._ser.in_waiting)
+                data = self._ser.read(want)
             except (self._serial_mod.SerialException, OSError) as e:
                 raise MotorLinkLostError(f"motor controller on {self.port}: read failed: {e}") from e
             packets = self._decoder.feed(data) if data else []
