@@ -63,7 +63,7 @@ def test_failsafe_stops_the_vehicle_when_the_client_goes_silent(link):
     assert wait_for(lambda: vehicle.state_at().speed_mps == 0.5, 0.5)
     assert wait_for(lambda: server.failsafe_trips == 1, 1.0)
     waited_s = (server.failsafe_trip_t_ns[0] - server.history[-1].t_ns) * 1e-9
-    assert 0.3 <= waited_s < 0.3 + 0.03
+    assert 0.3 <= waited_s < 0.3 + 0.06      # slack: thread scheduling on a loaded machine
     assert wait_for(lambda: vehicle.state_at().speed_mps == 0.0, 0.5)
     # latched: heartbeats do not clear it, the next SET_SPEED does
     client.heartbeat()

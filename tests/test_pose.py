@@ -136,3 +136,11 @@ def test_pose_with_sim_imu_against_vehicle_truth():
     err_fixed = math.hypot(q.x_m - s.x_m, q.y_m - s.y_m)
     assert err_imu < 0.5 * err_fixed
     assert err_imu < 0.01 * s.distance_m
+
+
+def test_sim_imu_from_config():
+    vehicle = SimVehicle(clock=FakeClock())
+    imu = SimImu.from_config(vehicle, PoseConfig(imu="sim", sim_imu_bias_drift_rad_per_s=0.01, sim_imu_noise_rad=0.0))
+    assert imu.noise_rad == 0.0 and 0.005 <= abs(imu.bias_rate_rad_per_s) <= 0.01
+    with pytest.raises(ConfigError, match=">= 0"):
+        SimImu(vehicle, bias_drift_rad_per_s=-1.0)

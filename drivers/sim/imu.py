@@ -14,6 +14,8 @@ import threading
 import numpy as np
 
 from drivers.sim.vehicle import SimVehicle
+from rover.config import PoseConfig
+from rover.errors import ConfigError
 
 _WALK_STEP_S = 1.0          # the bias rate random-walks once per simulated second
 
@@ -22,7 +24,7 @@ class SimImu:
     def __init__(self, vehicle: SimVehicle, seed: int = 0, bias_drift_rad_per_s: float = 2e-4,
                  noise_rad: float = 1e-3, t0_ns: int | None = None):
         if bias_drift_rad_per_s < 0 or noise_rad < 0:
-            raise ValueError("bias_drift_rad_per_s and noise_rad must be >= 0")
+            raise ConfigError("simulated IMU: bias_drift_rad_per_s and noise_rad must be >= 0")
         self.vehicle = vehicle
         self.seed = int(seed)
         self.noise_rad = float(noise_rad)
@@ -33,6 +35,11 @@ class SimImu:
         self._rng = rng
         self._lock = threading.Lock()
         self._t0_ns = vehicle.state_at().t_ns if t0_ns is None else int(t0_ns)
+
+    @classmethod
+    def from_config(cls, vehicle: SimVehicle, cfg: PoseConfig, seed: int = 0) -> "SimImu":
+        return cls(vehicle, seed=seed, bias_drift_rad_per_s=cfg.sim_imu_bias_drift_rad_per_s,
+                   noise_rad=cfg.sim_imu_noise_rad)
 
     def heading_error_rad(self, t_ns: int) -> float:
         """Integrated gyro error at ``t_ns`` (no white noise): what a pose would drift by."""
