@@ -45,7 +45,8 @@ class ConsoleInput(OperatorInput):
         self.port = port
         try:
             # a short write timeout: an operator who stopped reading must not stall the daemon
-            self._ser = serial.Serial(port, baudrate=baud, timeout=_READ_SLICE_S, write_timeout=0.05)
+            self._ser = serial.Serial(port, baudrate=baud, timeout=_READ_SLICE_S, write_timeout=0.05,
+                                      exclusive=True)
         except (serial.SerialException, OSError, ValueError) as e:
             raise SerialLinkError(f"console: cannot open {port} at {baud} baud: {e}") from e
         self._events: queue.Queue[OperatorEvent] = queue.Queue(maxsize=EVENT_QUEUE_LEN)

@@ -39,14 +39,16 @@ class SerialMotorController(MotorController):
         self.ack_timeout_s = float(ack_timeout_s)
         self.retries = int(retries)
         try:
+            # exclusive: a second daemon must not interleave frames on the same controller
             self._ser = serial.Serial(port, baudrate=baud, timeout=min(_READ_SLICE_S, self.ack_timeout_s),
-                                      write_timeout=max(0.5, self.ack_timeout_s))
+                                      write_timeout=max(0.5, self.ack_timeout_s), exclusive=True)
         except (serial.SerialException, OSError, ValueError) as e:
             raise SerialLinkError(f"motor controller: cannot open {port} at {baud} baud: {e}") from e
         self._lock = threading.Lock()
         self._decoder = Decoder()
         self._seq = 0
         self._history: deque[CommandRecord] = deque(maxlen=history_len)
+        self._history_lock = threading.Lock()     # readers must not wait for a slow request
         self._closed = False
         self.retransmissions = 0
         self.stale_replies = 0              # replies to an earlier sequence number (late ACKs)
@@ -84,13 +86,16 @@ class SerialMotorController(MotorController):
 
     @property
     def history(self) -> list[CommandRecord]:
-        with self._lock:
+        with self._history_lock:
             return list(self._history)
 
     @property
     def decoder_stats(self) -> dict[str, int]:
-        with self._lock:
-            return self._decoder.stats()
+        return self._decoder.stats()
+
+    def _record(self, t_ns: int, name: str, args: tuple, acked: bool) -> None:
+        with self._history_lock:
+            self._history.append(CommandRecord(t_ns, name, args, acked))
 
     # ---- request/response ----------------------------------------------------------
     def _request(self, cmd: Cmd, payload: bytes, name: str, args: tuple = (), retries: int | None = None
@@ -110,12 +115,12 @@ class SerialMotorController(MotorController):
                     self._write(frame)
                     reply = self._await_reply(seq, cmd)
                     if reply is not None:
-                        self._history.append(CommandRecord(record_t, name, args, True))
+                        self._record(record_t, name, args, True)
                         return self._check_reply(reply, cmd)
             except BaseException:
-                self._history.append(CommandRecord(record_t, name, args, False))
+                self._record(record_t, name, args, False)
                 raise
-            self._history.append(CommandRecord(record_t, name, args, False))
+            self._record(record_t, name, args, False)
         raise MotorLinkLostError(f"motor controller on {self.port}: no reply to {cmd.name} after "
                                  f"{retries + 1} tries of {self.ack_timeout_s:.3f} s")
 

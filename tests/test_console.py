@@ -144,3 +144,28 @@ def test_port_that_vanishes_is_reported_by_poll():
             while time.monotonic() < end:
                 con.poll()
                 time.sleep(0.01)
+
+
+def test_second_console_on_the_same_port_is_refused(console):
+    _, con = console
+    with pytest.raises(SerialLinkError, match="cannot open"):
+        ConsoleInput(con.port)
+
+
+def test_any_bytes_never_raise_and_the_next_command_still_counts():
+    from hypothesis import given, settings, strategies as st
+
+    with SimConsole() as sim, ConsoleInput(sim.device_path) as con:
+        # feed() is what the reader thread calls; driven directly, no thread races the test
+
+        @settings(max_examples=200, deadline=None)
+        @given(st.binary(max_size=600))
+        def check(garbage):
+            con.feed(garbage)
+            con.poll()
+            con.feed(b"\nstatus\n")
+            events = con.poll()
+            assert events and events[-1].action == "status"
+
+        check()
+        assert sim.client.read_lines(timeout_s=0.2)     # the error lines reached the operator

@@ -227,3 +227,9 @@ def test_close_with_a_dead_controller_does_not_raise():
 def test_missing_port_is_a_clear_error():
     with pytest.raises(SerialLinkError, match="/dev/does-not-exist"):
         SerialMotorController("/dev/does-not-exist")
+
+
+def test_port_already_in_use_is_a_clear_error(link):
+    _, server, _ = link
+    with pytest.raises(SerialLinkError, match="cannot open"):
+        SerialMotorController(server.device_path)
