@@ -37,3 +37,47 @@ def coarse_seed(truth: np.ndarray, grow_px: int = 4, gap=(140, 175)) -> np.ndarr
     if gap:
         s[:, gap[0]:gap[1]] = False
     return s
+
+
+def make_bundle(root, length_px: int = 900, width_px: int = 300, tile_px: int = 256, crack: bool = True,
+                detections: bool = True, crack_width_px: int = 3, seed: int = 0):
+    """A minimal bundle plus a strip (tiles through StripStore) with one long crack.
+
+    The crack runs along chainage across several tiles; ``detections.jsonl`` holds coarse
+    instances (one per 200 px of crack, polygons in strip pixels) as an on-board detector
+    would write them. Returns (bundle path, truth mask in strip pixels from (0, 0)).
+    """
+    import json
+    from pathlib import Path
+
+    from vision.camera_model import CameraModel
+    from vision.strip_store import RunMapping, StripStore
+
+    b = Path(root)
+    (b / "frames").mkdir(parents=True, exist_ok=True)
+    (b / "frames.csv").write_text("index,t_ns,file\n")
+    (b / "speed.csv").write_text("t_ns,speed_mps,distance_m\n0,0.5,0.0\n1000000000,0.5,0.9\n")
+    CameraModel.default().save(b / "camera.yaml")
+    truth = crack_truth(width_px, length_px, crack_width_px, amp_px=20.0) if crack else np.zeros((width_px, length_px), bool)
+    g = road(width_px, length_px, seed)
+    soft = cv2.GaussianBlur(truth.astype(np.float32), (0, 0), 0.6)
+    img = cv2.cvtColor(np.clip(g - 60 * soft, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+    valid = np.ones(truth.shape, bool)
+    with StripStore.create(b, mm_per_px=1.0, tile_px=tile_px) as store:
+        store.set_mapping(RunMapping.uniform(1.0, 1.0, length_px))
+        store.write_region(0, 0, img, valid)
+    if detections:
+        coarse = coarse_seed(truth, grow_px=3, gap=None)
+        lines = []
+        for x0 in range(0, length_px, 200):
+            part = np.zeros_like(coarse)
+            part[:, x0:x0 + 200] = coarse[:, x0:x0 + 200]
+            if not part.any():
+                continue
+            cs, _ = cv2.findContours(part.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+            for c in cs:
+                x, y, w, h = cv2.boundingRect(c)
+                lines.append(json.dumps({"event": "detection", "bbox": [x, y, x + w, y + h], "confidence": 0.8,
+                                         "mask": {"polygon": c.reshape(-1, 2).tolist()}}))
+        (b / "detections.jsonl").write_text("\n".join(lines) + ("\n" if lines else ""))
+    return b, truth

@@ -148,17 +148,18 @@ def link_length_px(skel: np.ndarray) -> float:
     return float(orth + math.sqrt(2) * diag)
 
 
-def orientation_length_px(skel: np.ndarray, window_px: int = 9) -> float:
-    """Skeleton length from the local orientation of each pixel.
+def length_weights(skel: np.ndarray, window_px: int = 9) -> np.ndarray:
+    """Length each skeleton pixel stands for (0 off the skeleton), from the local orientation.
 
     A digital line at angle theta has max(|cos|, |sin|) pixels per unit length, so each
     skeleton pixel stands for 1 / max(|cos|, |sin|) of length; theta is the principal axis of
     the skeleton pixels in a small window. Unlike link counting, this does not overestimate
     staircase-rendered curves (link counting is up to 8 % long at 22.5 degrees).
     """
+    out = np.zeros(skel.shape, np.float64)
     ys, xs = np.nonzero(skel)
     if ys.size == 0:
-        return 0.0
+        return out
     y0, x0 = ys.min(), xs.min()
     h, w = ys.max() - y0 + 1, xs.max() - x0 + 1
     pad = window_px
@@ -166,14 +167,19 @@ def orientation_length_px(skel: np.ndarray, window_px: int = 9) -> float:
     s[ys - y0 + pad, xs - x0 + pad] = 1.0
     yy, xx = np.mgrid[0:s.shape[0], 0:s.shape[1]].astype(np.float64)
     box = lambda a: cv2.boxFilter(a, -1, (window_px, window_px), normalize=False, borderType=cv2.BORDER_CONSTANT)
-    n = box(s)
+    n = np.maximum(box(s), 1)
     mx, my = box(s * xx), box(s * yy)
-    cxx = box(s * xx * xx) - mx * mx / np.maximum(n, 1)
-    cyy = box(s * yy * yy) - my * my / np.maximum(n, 1)
-    cxy = box(s * xx * yy) - mx * my / np.maximum(n, 1)
+    cxx = box(s * xx * xx) - mx * mx / n
+    cyy = box(s * yy * yy) - my * my / n
+    cxy = box(s * xx * yy) - mx * my / n
     theta = 0.5 * np.arctan2(2 * cxy, cxx - cyy)
     per_px = 1.0 / np.maximum(np.abs(np.cos(theta)), np.abs(np.sin(theta)))
-    return float(per_px[s > 0].sum())
+    out[ys, xs] = per_px[ys - y0 + pad, xs - x0 + pad]
+    return out
+
+
+def orientation_length_px(skel: np.ndarray, window_px: int = 9) -> float:
+    return float(length_weights(skel, window_px).sum())
 
 
 def distance_map(mask: np.ndarray) -> np.ndarray:

@@ -1,0 +1,281 @@
+"""`rover-hfr BUNDLE`: refine, measure and report the cracks of a whole run.
+
+The strip is processed tile by tile with an overlap (memory does not grow with run
+length); a crack crossing tiles stays one crack (vision.hfr.crack_index). Writes
+``BUNDLE/hfr/`` (docs/hfr.md): mask tiles aligned with the strip tiles, ``cracks.geojson``,
+``metrics.json`` and ``report.html``. The new folder is built aside and swapped in at the
+end, so a failed run never destroys an earlier result.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from rover.errors import BundleError, ModelError, RoverError
+from vision import metrics as M
+from vision.hfr.bundle_seeds import DetectionSeeds, DetectorSeeds, NoSeeds, SeedSource
+from vision.hfr.crack_index import Crack, CrackIndex
+from vision.hfr.refine import HfrConfig, load_hfr_config, refine
+from vision.refine_variants import VARIANT_PLAN
+
+VARIANTS = ("yolo", *VARIANT_PLAN)
+OUT_DIR = "hfr"
+
+
+@dataclass
+class HfrOptions:
+    variant: str = "yolo+hfr"
+    overlap_px: int = 64
+    stitch_if_missing: bool = True
+    progress: bool = True
+    preview_max_px: int = 6000
+    bin_mm: float = 10.0
+    min_length_mm: float = 30.0
+
+
+@dataclass
+class HfrResult:
+    out_dir: Path
+    cracks: list[Crack]
+    summary: M.RunSummary
+    notes: list[str] = field(default_factory=list)
+    tiles: int = 0
+    seconds: float = 0.0
+
+
+def _open_strip(bundle: Path, opts: HfrOptions, say: Callable[[str], None], notes: list[str]):
+    from vision.strip_store import StripStore
+    strip_json = bundle / "strip" / "strip.json"
+    if not strip_json.exists() and opts.stitch_if_missing:
+        msg = f"{bundle}: no strip map yet; running `rover stitch {bundle}` first"
+        say(msg)
+        notes.append(msg)
+        from vision.cli import stitch_bundle
+        try:
+            stitch_bundle(bundle, progress=opts.progress)
+        except RoverError as e:
+            notes.append(f"stitching failed: {e}")
+            say(f"stitching failed: {e}")
+            return None
+    try:
+        return StripStore.open(bundle)
+    except BundleError as e:
+        notes.append(str(e))
+        say(str(e))
+        return None
+
+
+def _seed_source(bundle: Path, variant: str, cfg: HfrConfig, say, notes: list[str],
+                 detector: Callable[[str], Callable] | None) -> SeedSource:
+    seed_name = VARIANT_PLAN.get(variant, ("yolo", None))[0]
+    det_path = bundle / "detections.jsonl"
+    if seed_name == "yolo" and det_path.exists():
+        src = DetectionSeeds.load(det_path, cfg.seeds)
+        if src.skipped_lines:
+            notes.append(f"{det_path}: {src.skipped_lines} unreadable line(s) skipped")
+        if len(src):
+            return src
+        notes.append(f"{det_path}: no detections in the file; detecting afresh")
+    elif seed_name == "yolo":
+        notes.append(f"{det_path}: missing; detecting afresh on the strip")
+    try:
+        if detector is not None:
+            fn = detector(seed_name)
+        else:
+            from vision.refine_variants import base_detector
+            fn = base_detector(seed_name)
+    except (ModelError, KeyError, ImportError) as e:
+        msg = f"no {seed_name} detector available ({e}); no seeds, so no cracks can be reported"
+        notes.append(msg)
+        say(msg)
+        return NoSeeds()
+    return DetectorSeeds(fn, f"{seed_name} run afresh by rover-hfr", params=cfg.seeds)
+
+
+def _tile_name(pattern: str, tu: int, tv: int) -> str:
+    return Path(pattern.format(tu=tu, tv=tv)).name
+
+
+def run_hfr(bundle: str | Path, opts: HfrOptions | None = None, cfg: HfrConfig | None = None,
+            say: Callable[[str], None] = print,
+            detector: Callable[[str], Callable] | None = None) -> HfrResult:
+    """Refine the whole strip of ``bundle`` and write ``bundle/hfr/``."""
+    from tools.report import gather_facts, write_report
+    opts = opts or HfrOptions()
+    if opts.variant not in VARIANTS:
+        raise RoverError(f"unknown variant {opts.variant!r} (known: {', '.join(VARIANTS)})")
+    cfg = cfg or load_hfr_config()
+    bundle = Path(bundle)
+    if not bundle.is_dir():
+        raise BundleError(f"{bundle}: not a bundle folder")
+    t0 = time.perf_counter()
+    notes: list[str] = []
+    facts = gather_facts(bundle, notes)
+    work = bundle / f".{OUT_DIR}.tmp"
+    shutil.rmtree(work, ignore_errors=True)
+    (work / "tiles").mkdir(parents=True)
+    store = _open_strip(bundle, opts, say, notes)
+    mm = store.mm_per_px if store else 1.0
+    index = CrackIndex(bin_px=max(1, round(opts.bin_mm / mm)), min_length_px=opts.min_length_mm / mm)
+    preview, scale, origin = None, 1.0, (0, 0)
+    n_tiles = 0
+    seeds_desc = "none"
+    if store is not None:
+        keys = store.tile_keys
+        if not keys:
+            notes.append("the strip is empty (nothing was painted): empty result")
+        else:
+            source = _seed_source(bundle, opts.variant, cfg, say, notes, detector)
+            seeds_desc = source.description
+            u0e, v0e, u1e, v1e = store.extent
+            scale = min(1.0, opts.preview_max_px / max(u1e - u0e, 1))
+            origin = (u0e, v0e)
+            preview = np.zeros((max(1, round((v1e - v0e) * scale)), max(1, round((u1e - u0e) * scale)), 3), np.uint8)
+            stages = VARIANT_PLAN.get(opts.variant, (None, None))[1]
+            pattern = "u{tu:+05d}_v{tv:+05d}.png"
+            T, ov = store.tile_px, opts.overlap_px
+            bar = _progress(len(keys), opts.progress)
+            for tu, tv in keys:
+                wu0, wv0 = tu * T - ov, tv * T - ov
+                bgr, valid = store.read_region(wu0, wv0, (tu + 1) * T + ov, (tv + 1) * T + ov)
+                seed, conf = source(wu0, wv0, bgr, valid)
+                if stages and seed.any():
+                    mask = refine(bgr, seed, cfg, stages).mask & valid
+                else:
+                    mask = seed & valid
+                core = (ov, ov + T, ov, ov + T)
+                index.add_tile((tu, tv), wu0, wv0, mask, core, conf)
+                core_mask = mask[ov:ov + T, ov:ov + T]
+                if not cv2.imwrite(str(work / "tiles" / _tile_name(pattern, tu, tv)), core_mask.astype(np.uint8) * 255):
+                    raise BundleError(f"{work / 'tiles'}: cannot write mask tile")
+                _paint_preview(preview, bgr[ov:ov + T, ov:ov + T], valid[ov:ov + T, ov:ov + T], core_mask,
+                               tu * T - origin[0], tv * T - origin[1], scale)
+                n_tiles += 1
+                bar.update(1)
+            bar.close()
+    cracks = index.finish()
+    summary = M.summarize([c.measure() for c in cracks])
+    seconds = time.perf_counter() - t0
+    meta = {"variant": opts.variant, "seeds": seeds_desc, "mm_per_px": mm, "tiles": n_tiles,
+            "overlap_px": opts.overlap_px, "seconds": round(seconds, 3), "notes": notes,
+            "k1": cfg.morphology.k1, "k2": cfg.morphology.k2}
+    to_run = store.pixel_to_run if store else (lambda uv: np.asarray(uv, float).reshape(-1, 2) * [mm / 1000, -mm / 1000])
+    geo = cracks_geojson(cracks, to_run, mm)
+    met = metrics_json(summary, geo, mm, meta)
+    (work / "cracks.geojson").write_text(json.dumps(geo))
+    (work / "metrics.json").write_text(json.dumps(met, indent=1))
+    write_report(work / "report.html", facts, met, geo, preview, scale, origin, to_run, mm)
+    if store is None:
+        (work / "tiles").rmdir()
+    final = bundle / OUT_DIR
+    old = bundle / f".{OUT_DIR}.old"
+    shutil.rmtree(old, ignore_errors=True)
+    if final.exists():
+        final.rename(old)
+    work.rename(final)
+    shutil.rmtree(old, ignore_errors=True)
+    return HfrResult(final, cracks, summary, notes, n_tiles, seconds)
+
+
+def _progress(total: int, enabled: bool):
+    from tqdm import tqdm
+    return tqdm(total=total, unit="tile", desc="rover-hfr", disable=not enabled, file=sys.stderr)
+
+
+def _paint_preview(preview, bgr, valid, mask, du, dv, scale) -> None:
+    img = bgr.copy()
+    img[~valid] = (40, 40, 40)
+    img[mask] = (0, 0, 255)
+    if scale < 1.0:
+        # the red overlay survives INTER_AREA better when thickened first
+        grown = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=max(0, int(0.5 / scale)))
+        img[grown > 0] = (0, 0, 255)
+    x0, y0 = round(du * scale), round(dv * scale)
+    x1, y1 = round((du + bgr.shape[1]) * scale), round((dv + bgr.shape[0]) * scale)
+    xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x1, preview.shape[1]), min(y1, preview.shape[0])
+    if xb <= xa or yb <= ya:
+        return
+    small = cv2.resize(img, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+    preview[ya:yb, xa:xb] = small[ya - y0:yb - y0, xa - x0:xb - x0]
+
+
+def cracks_geojson(cracks: list[Crack], to_run, mm_per_px: float) -> dict:
+    """One Feature per crack (MultiPolygon, run frame metres) plus its centreline LineString."""
+    feats = []
+    for c in cracks:
+        polys = [[_ring(to_run(o.astype(np.float64)))] for o in c.outlines]
+        centre = to_run(c.profile[:, :2]) if len(c.profile) else np.zeros((0, 2))
+        line = [[round(float(x), 4), round(float(y), 4)] for x, y in centre]
+        if len(line) == 1:
+            line = line * 2
+        ends = to_run(np.array([[c.u_min, 0.0], [c.u_max + 1, 0.0]]))
+        props = {"id": c.id, "length_m": round(c.length_px * mm_per_px / 1000, 4),
+                 "mean_width_mm": round(c.mean_width_px * mm_per_px, 3),
+                 "max_width_mm": round(c.max_width_px * mm_per_px, 3), "branches": c.branches,
+                 "confidence": round(float(c.confidence), 3),
+                 "chainage_start_m": round(float(ends[0, 0]), 4), "chainage_end_m": round(float(ends[1, 0]), 4),
+                 "lateral_m": round(float(np.mean(centre[:, 1])), 4) if len(centre) else None,
+                 "centreline": line,
+                 "width_profile": [[round(float(ch), 4), round(float(w * mm_per_px), 3)]
+                                   for ch, w in zip(centre[:, 0], c.profile[:, 2])]}
+        feats.append({"type": "Feature", "geometry": {"type": "MultiPolygon", "coordinates": polys},
+                      "properties": {"kind": "crack", **props}})
+        if len(line) >= 2:
+            feats.append({"type": "Feature", "geometry": {"type": "LineString", "coordinates": line},
+                          "properties": {"kind": "centreline", "id": c.id}})
+    return {"type": "FeatureCollection", "name": "cracks", "crs_note": "run frame, metres: x chainage forward, y left",
+            "features": feats}
+
+
+def _ring(xy: np.ndarray) -> list[list[float]]:
+    pts = [[round(float(x), 4), round(float(y), 4)] for x, y in xy]
+    return pts + [pts[0]]
+
+
+def metrics_json(summary: M.RunSummary, geo: dict, mm_per_px: float, meta: dict) -> dict:
+    """The method's Table 5 columns for the run and per crack."""
+    k = mm_per_px
+    run = {"count": summary.count, "total_length_m": round(summary.total_length_px * k / 1000, 4),
+           "mean_width_mm": round(summary.mean_width_px * k, 3), "max_width_mm": round(summary.max_width_px * k, 3),
+           "sci": round(summary.sci, 4), "continuity_m": round(summary.continuity_px * k / 1000, 4),
+           "branches": summary.branches}
+    per = [{key: f["properties"][key] for key in ("id", "length_m", "mean_width_mm", "max_width_mm", "branches",
+                                                   "confidence", "chainage_start_m", "chainage_end_m", "lateral_m")}
+           for f in geo["features"] if f["properties"]["kind"] == "crack"]
+    return {"format": "rover-hfr-metrics", "version": 1, **meta, "run": run, "cracks": per}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="rover-hfr", description=__doc__.split("\n")[0])
+    ap.add_argument("bundle", type=Path)
+    ap.add_argument("--variant", default="yolo+hfr", choices=VARIANTS)
+    ap.add_argument("--config", type=Path, default=None, help="HFR parameters (default: the calibrated ones shipped)")
+    ap.add_argument("--overlap-px", type=int, default=64, help="tile overlap, px")
+    ap.add_argument("--no-stitch", action="store_true", help="never run the stitcher for a bundle without a strip")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    a = ap.parse_args(argv)
+    say = (lambda m: None) if a.quiet else (lambda m: print(f"rover-hfr: {m}", file=sys.stderr))
+    try:
+        cfg = load_hfr_config(a.config)
+        res = run_hfr(a.bundle, HfrOptions(a.variant, a.overlap_px, not a.no_stitch, not a.quiet), cfg, say)
+    except RoverError as e:
+        print(f"rover-hfr: error: {e}", file=sys.stderr)
+        return 1
+    s = res.summary
+    print(f"rover-hfr: {s.count} crack(s) over {res.tiles} tile(s) in {res.seconds:.1f} s -> {res.out_dir}")
+    for n in res.notes:
+        print(f"rover-hfr: note: {n}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,139 @@
+"""Seed sources for refining a strip window: the bundle's detections, or a fresh detector.
+
+A source is called with a strip window ``(u0, v0, bgr, valid)`` and returns the seed
+mask C0 and the per-pixel seed confidence of that window (stage 1, :mod:`vision.hfr.seeds`).
+"""
+from __future__ import annotations
+
+import bisect
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Protocol
+
+import cv2
+import numpy as np
+
+from rover.errors import BundleError
+from vision.hfr.seeds import Instance, SeedParams, merge_instances
+
+
+class SeedSource(Protocol):
+    description: str
+
+    def __call__(self, u0: int, v0: int, bgr: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+@dataclass
+class StripInstance:
+    bbox: tuple[int, int, int, int]       # u0, v0, u1, v1 strip px, exclusive
+    mask: np.ndarray                      # (v1 - v0) x (u1 - u0) bool
+    confidence: float
+
+
+def _decode_mask(rec: dict, bbox: tuple[int, int, int, int]) -> np.ndarray:
+    u0, v0, u1, v1 = bbox
+    h, w = v1 - v0, u1 - u0
+    m = rec.get("mask", rec)
+    if isinstance(m, dict) and "rle" in m:
+        # run lengths over the bbox, row-major, starting with a run of zeros
+        counts = np.asarray(m["rle"], np.int64)
+        vals = np.zeros(counts.size, np.uint8)
+        vals[1::2] = 1
+        flat = np.repeat(vals, counts)
+        if flat.size != h * w:
+            raise ValueError(f"RLE covers {flat.size} pixels, bbox has {h * w}")
+        return flat.reshape(h, w).astype(bool)
+    polys = None
+    if isinstance(m, dict):
+        polys = m.get("polygons") or ([m["polygon"]] if "polygon" in m else None)
+    elif isinstance(m, list):
+        polys = m if m and isinstance(m[0][0], (list, tuple)) else [m]
+    if not polys:
+        raise ValueError("no mask (expected 'rle', 'polygon' or 'polygons')")
+    out = np.zeros((h, w), np.uint8)
+    for p in polys:
+        pts = np.round(np.asarray(p, np.float64) - [u0, v0]).astype(np.int32).reshape(-1, 1, 2)
+        cv2.fillPoly(out, [pts], 1)
+        cv2.polylines(out, [pts], True, 1, 1)     # thin cracks: keep the outline pixels too
+    return out.astype(bool)
+
+
+@dataclass
+class DetectionSeeds:
+    """Seeds from ``<bundle>/detections.jsonl``: instances in strip pixels."""
+    instances: list[StripInstance]
+    params: SeedParams = field(default_factory=SeedParams)
+    skipped_lines: int = 0
+    description: str = "on-board detections"
+
+    @classmethod
+    def load(cls, path: str | Path, params: SeedParams | None = None) -> "DetectionSeeds":
+        p = Path(path)
+        try:
+            lines = p.read_text(errors="replace").splitlines()
+        except OSError as e:
+            raise BundleError(f"{p}: unreadable: {e}") from e
+        out, skipped = [], 0
+        for line in lines:
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+                if rec.get("event") not in (None, "detection"):
+                    continue
+                b = rec.get("bbox_px") or rec.get("strip_bbox") or rec["bbox"]
+                bbox = tuple(int(round(float(x))) for x in b)
+                if len(bbox) != 4 or bbox[2] <= bbox[0] or bbox[3] <= bbox[1]:
+                    raise ValueError(f"bad bbox {b!r}")
+                conf = float(rec.get("confidence", rec.get("conf", rec.get("score", 1.0))))
+                out.append(StripInstance(bbox, _decode_mask(rec, bbox), conf))
+            except (ValueError, KeyError, TypeError, IndexError, json.JSONDecodeError):
+                skipped += 1          # a torn or foreign line must not sink the whole run
+        out.sort(key=lambda i: i.bbox[0])
+        return cls(out, params or SeedParams(), skipped)
+
+    def __len__(self) -> int:
+        return len(self.instances)
+
+    def __post_init__(self) -> None:
+        self._u0 = [i.bbox[0] for i in self.instances]
+        self._max_w = max((i.bbox[2] - i.bbox[0] for i in self.instances), default=0)
+
+    def __call__(self, u0, v0, bgr, valid):
+        h, w = valid.shape
+        lo = bisect.bisect_left(self._u0, u0 - self._max_w)
+        hi = bisect.bisect_right(self._u0, u0 + w)
+        near = []
+        for inst in self.instances[lo:hi]:
+            a0, b0, a1, b1 = inst.bbox
+            if a1 <= u0 or b1 <= v0 or a0 >= u0 + w or b0 >= v0 + h:
+                continue
+            near.append(Instance(a0 - u0, b0 - v0, inst.mask, inst.confidence))
+        seed, conf = merge_instances(near, (h, w), self.params)
+        return seed & valid, conf
+
+
+@dataclass
+class DetectorSeeds:
+    """Seeds computed afresh by a detector callable ``bgr -> 0/255 mask``."""
+    detect: Callable[[np.ndarray], np.ndarray]
+    description: str
+    confidence: float = 1.0
+    params: SeedParams = field(default_factory=SeedParams)
+
+    def __call__(self, u0, v0, bgr, valid):
+        if not valid.any():
+            z = np.zeros(valid.shape, bool)
+            return z, z.astype(np.float32)
+        m = np.asarray(self.detect(bgr))
+        seed, conf = merge_instances([Instance(0, 0, m > 0, self.confidence)], valid.shape, self.params)
+        return seed & valid, conf
+
+
+class NoSeeds:
+    description = "none"
+
+    def __call__(self, u0, v0, bgr, valid):
+        z = np.zeros(valid.shape, bool)
+        return z, z.astype(np.float32)

@@ -1,0 +1,64 @@
+"""The ablation variants of the method (its Tables 7 and 8) as ``image_bgr -> 0/255 mask``.
+
+| variant | seeds | refinement |
+| --- | --- | --- |
+| `yolo` | YOLOv8-seg | none |
+| `yolo+dilation` | YOLOv8-seg | dilation phase only (C1) |
+| `yolo+erosion` | YOLOv8-seg | erosion phase only, on the seeds |
+| `yolo+hfr` | YOLOv8-seg | full HFR (dilate, erode, watershed) |
+| `hfr-only` | the classical detector (no learning) | full HFR |
+
+The detectors are taken from ``tools.eval.VARIANTS`` (``yolo``, ``classical``) when first
+called, so importing this module loads no model.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from vision.hfr.refine import HfrConfig, Stages, load_hfr_config, refine
+
+MaskFn = Callable[[np.ndarray], np.ndarray]
+
+# variant -> (seed detector, HFR stages or None)
+VARIANT_PLAN: dict[str, tuple[str, Stages | None]] = {
+    "yolo+dilation": ("yolo", "dilation"),
+    "yolo+erosion": ("yolo", "erosion"),
+    "yolo+hfr": ("yolo", "full"),
+    "hfr-only": ("classical", "full"),
+}
+
+
+def base_detector(name: str) -> MaskFn:
+    """The teammates' detector ``name`` from the rover-eval registry."""
+    from tools.eval import VARIANTS
+    factory = VARIANTS[name]
+    made = factory()
+    return made
+
+
+class RefinedVariant:
+    """Seeds from ``base`` refined by the given HFR ``stages``."""
+
+    def __init__(self, base: MaskFn, stages: Stages, cfg: HfrConfig | None = None):
+        self.base = base
+        self.stages = stages
+        self.cfg = cfg or load_hfr_config()
+
+    def __call__(self, image_bgr: np.ndarray) -> np.ndarray:
+        seed = np.asarray(self.base(image_bgr)) > 0
+        return refine(image_bgr, seed, self.cfg, self.stages).mask.astype(np.uint8) * 255
+
+
+def make_variant(name: str, cfg: HfrConfig | None = None, base: MaskFn | None = None) -> MaskFn:
+    """Build variant ``name``; ``base`` overrides its seed detector (tests, calibration)."""
+    if name not in VARIANT_PLAN:
+        raise KeyError(f"unknown refinement variant {name!r} (known: {', '.join(VARIANT_PLAN)})")
+    seed_name, stages = VARIANT_PLAN[name]
+    return RefinedVariant(base or base_detector(seed_name), stages, cfg)
+
+
+def factories() -> dict[str, Callable[[], MaskFn]]:
+    """Lazy constructors for the rover-eval ``VARIANTS`` registry."""
+    return {name: (lambda n=name: make_variant(n)) for name in VARIANT_PLAN}
