@@ -294,7 +294,7 @@ class Daemon:
         if writer is not None and not writer.closed:
             writer.log_event("state", state=state.value, previous=old.value, reason=reason)
         log.info("state %s -> %s (%s)", old.value, state.value, reason)
-        self.notifier.status(self.status_text())
+        self.notifier.status(self.status_text(), force=True)
         if self.hw is not None:
             self.hw.operator.notify(f"state {state.value}: {reason}")
 
@@ -317,7 +317,7 @@ class Daemon:
             except Exception as close_error:    # e.g. no space for the manifest: repair will write it
                 log.error("closing the bundle after the fault failed: %s", close_error)
         self.state = State.FAULT
-        self.notifier.status(self.status_text())
+        self.notifier.status(self.status_text(), force=True)
         if self.hw is not None:
             try:
                 self.hw.operator.notify(f"FAULT: {type(e).__name__}: {e}")

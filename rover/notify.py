@@ -58,7 +58,7 @@ class NullNotifier:
     def ready(self, status: str = "") -> None:
         pass
 
-    def status(self, text: str) -> None:
+    def status(self, text: str, force: bool = False, min_interval_s: float = 1.0) -> None:
         pass
 
     def watchdog(self, force: bool = False) -> None:
@@ -84,9 +84,13 @@ class SdNotifier(NullNotifier):
         self.address = _address(socket_path)
         self.watchdog_s = watchdog_s
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        # never block the main loop on a slow manager: a full queue drops the datagram
+        self._sock.setblocking(False)
         self._lock = threading.Lock()
+        self.dropped = 0
         self._last_watchdog = 0.0
         self._last_status = None
+        self._last_status_t = -1e9
 
     def send(self, **fields: str) -> None:
         # newline-separated KEY=VALUE; a newline inside STATUS would start a bogus key
@@ -94,6 +98,10 @@ class SdNotifier(NullNotifier):
         with self._lock:
             try:
                 self._sock.sendto(msg.encode(), self.address)
+            except BlockingIOError:
+                self.dropped += 1
+                if self.dropped in (1, 10, 100) or self.dropped % 1000 == 0:
+                    log.warning("NOTIFY_SOCKET is full: %d notification(s) dropped", self.dropped)
             except OSError as e:
                 raise HardwareError(f"sd_notify to NOTIFY_SOCKET failed: {e}") from e
 
@@ -104,10 +112,12 @@ class SdNotifier(NullNotifier):
             self._last_status = status
         self.send(**fields)
 
-    def status(self, text: str) -> None:
-        if text == self._last_status:
-            return          # STATUS is sent from the main loop; only changes matter
-        self._last_status = text
+    def status(self, text: str, force: bool = False, min_interval_s: float = 1.0) -> None:
+        """STATUS=text when it changed, at most every ``min_interval_s`` unless ``force``."""
+        now = time.monotonic()
+        if text == self._last_status or (not force and now - self._last_status_t < min_interval_s):
+            return
+        self._last_status, self._last_status_t = text, now
         self.send(STATUS=text)
 
     def watchdog(self, force: bool = False) -> None:

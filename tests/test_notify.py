@@ -84,3 +84,17 @@ def test_send_to_a_missing_socket_is_a_hardware_error(tmp_path):
     with SdNotifier(str(tmp_path / "nobody.sock")) as n:
         with pytest.raises(HardwareError, match="sd_notify"):
             n.ready()
+
+
+def test_status_is_rate_limited_unless_forced_and_a_full_queue_never_blocks(tmp_path):
+    path = str(tmp_path / "n.sock")
+    with _bind(path) as srv, SdNotifier(path) as n:
+        n.status("a")
+        n.status("b")                    # within 1 s: suppressed
+        n.status("c", force=True)        # a state change: sent at once
+        srv.settimeout(0.2)
+        assert _recv(srv) == {"STATUS": "a"}
+        assert _recv(srv) == {"STATUS": "c"}
+        for i in range(200):             # nobody reads: the kernel queue fills, send must not block
+            n.send(STATUS=str(i))
+        assert n.dropped > 0
