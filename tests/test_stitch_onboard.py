@@ -1,0 +1,86 @@
+"""OnboardVision as the daemon drives it: frames + odometry + pose in, strip and stretches out."""
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.base import Frame, Odometry, Pose
+from rover.bundle import BundleReader
+from rover.config import RoverConfig
+from rover.errors import VisionError
+from vision.cli import odometry_at
+from vision.onboard import OnboardVision
+from vision.strip_store import StripStore
+
+
+@pytest.fixture(scope="module")
+def sim_bundle(tmp_path_factory):
+    from drivers.sim.offline import render_bundle
+    cfg = RoverConfig()
+    cfg.sim.road.length_m = 5.0
+    return Path(render_bundle(cfg, tmp_path_factory.mktemp("sim"), 1.2, 0.5))
+
+
+def _cfg(**stitch):
+    cfg = RoverConfig()
+    cfg.vision.detect.enabled = False
+    for k, v in stitch.items():
+        setattr(cfg.vision.stitch, k, v)
+    return cfg
+
+
+def _feed(vision, bundle, blank_at=None):
+    rd = BundleReader(bundle)
+    frames = rd.frames()
+    odo = odometry_at(rd.speed(), np.array([f.t_ns for f in frames]))
+    for k, rec in enumerate(frames):
+        img = rd.read_image(rec)
+        if k == blank_at:
+            img = np.zeros_like(img)
+        # odometry as the daemon has it: polled a little before the exposure
+        vision.process(Frame(rec.index, rec.t_ns, img, 2000, 2.0),
+                       Odometry(rec.t_ns - 20_000_000, 0.5, float(odo[k]) - 0.5 * 0.02),
+                       Pose(rec.t_ns, 0.0, 0.0, 0.0, 30.0))
+    return rd.camera(), len(frames)
+
+
+def test_strip_built_and_stretches_handed_over(sim_bundle, tmp_path):
+    events, stretches = [], []
+    cam = BundleReader(sim_bundle).camera()
+    with OnboardVision(_cfg(stretch_px=256, flush_every=5), tmp_path, cam, events.append, lambda m: None,
+                       on_stretch=stretches.append) as vis:
+        _, n = _feed(vis, sim_bundle, blank_at=8)
+        assert (tmp_path / "strip" / "strip.json").exists()      # flushed during the run
+    store = StripStore.open(tmp_path)
+    u0, v0, u1, v1 = store.extent
+    assert len(stretches) >= 3
+    # stretches tile the strip in order without overlap, and match what is on disk
+    assert stretches[0].u0 == u0 and stretches[-1].u0 + stretches[-1].image.shape[1] == u1
+    for a, b in zip(stretches, stretches[1:]):
+        assert b.u0 == a.u0 + a.image.shape[1] and b.index == a.index + 1
+    s = stretches[1]
+    disk, valid = store.read_region(s.u0, s.v0, s.u0 + s.image.shape[1], s.v0 + s.image.shape[0])
+    assert (valid == s.valid).all() and (disk[valid] == s.image[s.valid]).all()
+    assert s.mm_per_px == 1.0 and s.pixel_to_run(np.array([[1000.0, 0.0]]))[0, 0] == pytest.approx(1.0, abs=0.02)
+    seams = [e for e in events if e["event"] == "seam"]
+    assert len(seams) == 1 and "blank" in seams[0]["reason"]
+    assert any(e["event"] == "note" and e.get("placed") == n for e in events)
+
+
+def test_detector_enabled_but_missing_is_a_clear_error(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "vision.detect_worker", None)
+    cfg = RoverConfig()
+    cfg.vision.detect.enabled = True
+    from vision.camera_model import CameraModel
+    with pytest.raises(VisionError, match="detect_worker"):
+        OnboardVision(cfg, tmp_path, CameraModel.default(), lambda e: None, lambda m: None)
+
+
+def test_process_after_close_refused(tmp_path):
+    from vision.camera_model import CameraModel
+    vis = OnboardVision(_cfg(), tmp_path, CameraModel.default(), lambda e: None, lambda m: None)
+    vis.close()
+    vis.close()
+    with pytest.raises(VisionError):
+        vis.process(Frame(0, 1, np.zeros((600, 800, 3), np.uint8), 1, 1), Odometry(1, 0, 0), Pose(1, 0, 0, 0, 30))
