@@ -38,6 +38,7 @@ class HfrOptions:
     stitch_if_missing: bool = True
     progress: bool = True
     preview_max_px: int = 6000
+    preview_row_px: int = 1600
     bin_mm: float = 10.0
     min_length_mm: float = 30.0
 
@@ -147,6 +148,9 @@ def run_hfr(bundle: str | Path, opts: HfrOptions | None = None, cfg: HfrConfig |
             for tu, tv in keys:
                 wu0, wv0 = tu * T - ov, tv * T - ov
                 bgr, valid = store.read_region(wu0, wv0, (tu + 1) * T + ov, (tv + 1) * T + ov)
+                if valid.any() and not valid.all():
+                    # no-data pixels are black: a dark "crack" to any detector; make them plain road
+                    bgr[~valid] = np.median(bgr[valid], axis=0).astype(np.uint8)
                 seed, conf = source(wu0, wv0, bgr, valid)
                 if stages and seed.any():
                     mask = refine(bgr, seed, cfg, stages).mask & valid
@@ -173,7 +177,7 @@ def run_hfr(bundle: str | Path, opts: HfrOptions | None = None, cfg: HfrConfig |
     met = metrics_json(summary, geo, mm, meta)
     (work / "cracks.geojson").write_text(json.dumps(geo))
     (work / "metrics.json").write_text(json.dumps(met, indent=1))
-    write_report(work / "report.html", facts, met, geo, preview, scale, origin, to_run, mm)
+    write_report(work / "report.html", facts, met, geo, preview, scale, origin, to_run, mm, opts.preview_row_px)
     if store is None:
         (work / "tiles").rmdir()
     final = bundle / OUT_DIR

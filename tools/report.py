@@ -11,7 +11,6 @@ from __future__ import annotations
 import base64
 import csv
 import html
-import json
 from pathlib import Path
 from typing import Callable
 
@@ -76,10 +75,10 @@ def _data_uri(img: np.ndarray) -> str:
     return "data:image/jpeg;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
 
 
-def _preview_rows(preview: np.ndarray | None) -> list[str]:
+def _preview_rows(preview: np.ndarray | None, row_px: int) -> list[str]:
     if preview is None or preview.size == 0:
         return []
-    return [_data_uri(preview[:, x:x + ROW_PX]) for x in range(0, preview.shape[1], ROW_PX)]
+    return [_data_uri(preview[:, x:x + row_px]) for x in range(0, preview.shape[1], row_px)]
 
 
 def width_plot_svg(geo: dict) -> str:
@@ -125,10 +124,10 @@ def _fmt(v, nd=2) -> str:
 
 
 def write_report(path: Path, facts: dict, met: dict, geo: dict, preview: np.ndarray | None, scale: float,
-                 origin: tuple[int, int], to_run: Callable, mm_per_px: float) -> None:
+                 origin: tuple[int, int], to_run: Callable, mm_per_px: float, row_px: int = ROW_PX) -> None:
     e = html.escape
     run = met["run"]
-    rows = _preview_rows(preview)
+    rows = _preview_rows(preview, row_px)
     fact_rows = [("Date (UTC)", facts.get("date")), ("Vehicle", facts.get("vehicle")), ("Bundle", facts.get("bundle")),
                  ("Distance (odometry)", f"{facts['distance_m']:.2f} m" if facts.get("distance_m") is not None else None),
                  ("Frames", facts.get("frames")), ("Flagged seams", facts.get("flagged_seams")),
@@ -169,7 +168,7 @@ th {{ background: #eee; }} td:first-child, th:first-child {{ text-align: left; }
 <h2>Width along chainage</h2>
 {width_plot_svg(geo)}
 <h2>Strip with cracks (red)</h2>
-<p>Chainage grows to the right from {start_m:.2f} m; each row is {ROW_PX / max(scale, 1e-9) * mm_per_px / 1000:.2f} m of strip
+<p>Chainage grows to the right from {start_m:.2f} m; each row is {row_px / max(scale, 1e-9) * mm_per_px / 1000:.2f} m of strip
 at {1 / max(scale, 1e-9) * mm_per_px:.2f} mm per preview pixel; the top of each row is the vehicle's left.</p>
 <div class="preview">{''.join(f'<img alt="strip preview part {i + 1}" src="{u}">' for i, u in enumerate(rows)) or '<p>No strip.</p>'}</div>
 <script>

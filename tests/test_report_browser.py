@@ -1,0 +1,47 @@
+"""report.html rendered by a real headless Chromium: it renders, and every image loads.
+
+Needs the Debian packages ``chromium`` (``apt-get install -y chromium chromium-driver``);
+skipped with that message when no Chromium is installed.
+"""
+import re
+import shutil
+import subprocess
+
+import pytest
+
+from tools import hfr as H
+
+from hfr_synth import make_bundle
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="needs Chromium: apt-get install -y chromium chromium-driver")
+
+
+def _dump_dom(page, tmp_path) -> str:
+    profile = tmp_path / "profile"
+    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+           "--no-first-run", f"--user-data-dir={profile}", "--virtual-time-budget=5000", "--dump-dom",
+           page.as_uri()]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=90)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout
+
+
+@pytest.mark.parametrize("crack", [True, False])
+def test_report_renders_and_its_images_load(tmp_path, crack):
+    b, _ = make_bundle(tmp_path / "20261214T060000Z_rover07", length_px=900, crack=crack)
+    H.run_hfr(b, H.HfrOptions(progress=False, preview_max_px=500, preview_row_px=300), say=lambda m: None)
+    page = b / "hfr" / "report.html"
+    text = page.read_text()
+    assert "http://" not in text.replace("http://www.w3.org/2000/svg", "") and "https://" not in text
+    dom = _dump_dom(page, tmp_path)
+    m = re.search(r'<body data-images="(\d+)/(\d+)"', dom)
+    assert m, "the page's load script did not run"
+    loaded, total = int(m.group(1)), int(m.group(2))
+    assert total >= 2 and loaded == total                        # 500 preview px at 300 per row: 2 rows
+    assert "rover07" in dom and "2026-12-14T06:00:00Z" in dom
+    assert "<svg" in dom
+    if crack:
+        assert 'class="crack-width"' in dom and "<table class=\"cracks\">" in dom
+    else:
+        assert "No cracks found." in dom

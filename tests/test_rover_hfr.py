@@ -1,0 +1,161 @@
+"""rover-hfr end to end on small synthetic bundles whose strip is written through StripStore."""
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from rover.errors import BundleError, ModelError, RoverError
+from tools import hfr as H
+from vision import metrics as M
+from vision.strip_store import StripStore
+
+from hfr_synth import coarse_seed, make_bundle
+
+OPTS = H.HfrOptions(progress=False)
+
+
+def _load(b):
+    out = b / "hfr"
+    return json.loads((out / "cracks.geojson").read_text()), json.loads((out / "metrics.json").read_text())
+
+
+def test_crack_crossing_tiles_stays_one_crack_and_is_measured(tmp_path):
+    b, truth = make_bundle(tmp_path / "run", length_px=900, tile_px=256)
+    res = H.run_hfr(b, OPTS, say=lambda m: None)
+    geo, met = _load(b)
+    cracks = [f for f in geo["features"] if f["properties"]["kind"] == "crack"]
+    assert len(cracks) == 1 and met["run"]["count"] == 1          # 4 tiles long, one crack
+    t = M.measure_crack(truth)
+    p = cracks[0]["properties"]
+    assert p["length_m"] == pytest.approx(t.length_px / 1000, rel=0.05)
+    assert p["mean_width_mm"] == pytest.approx(t.mean_width_px, rel=0.2)
+    assert p["chainage_start_m"] == pytest.approx(0.01, abs=0.01)
+    assert p["chainage_end_m"] == pytest.approx(0.89, abs=0.01)
+    assert p["confidence"] == pytest.approx(0.8, abs=0.05)
+    assert {"id", "branches", "max_width_mm", "centreline"} <= set(p)
+    # geometry in the run frame: the crack lies right of the path (y < 0), ~0.15 m
+    xy = np.array([pt for poly in cracks[0]["geometry"]["coordinates"] for ring in poly for pt in ring])
+    assert cracks[0]["geometry"]["type"] == "MultiPolygon"
+    assert xy[:, 0].min() >= 0 and xy[:, 0].max() <= 0.9
+    assert -0.2 < xy[:, 1].mean() < -0.1
+    line = [f for f in geo["features"] if f["properties"]["kind"] == "centreline"]
+    assert len(line) == 1 and line[0]["geometry"]["type"] == "LineString"
+    assert {"count", "total_length_m", "mean_width_mm", "sci", "continuity_m", "branches"} <= set(met["run"])
+    assert met["run"]["sci"] == pytest.approx(1.0)
+
+
+def test_mask_tiles_align_with_strip_tiles(tmp_path):
+    b, truth = make_bundle(tmp_path / "run", length_px=600, tile_px=256)
+    H.run_hfr(b, OPTS, say=lambda m: None)
+    store = StripStore.open(b)
+    names = sorted(p.name for p in (b / "strip" / "tiles").glob("*.png"))
+    assert names == sorted(p.name for p in (b / "hfr" / "tiles").glob("*.png"))
+    full = np.zeros((512, 768), bool)
+    for tu, tv in store.tile_keys:
+        m = cv2.imread(str(b / "hfr" / "tiles" / f"u{tu:+05d}_v{tv:+05d}.png"), cv2.IMREAD_GRAYSCALE)
+        assert m.shape == (256, 256) and set(np.unique(m)) <= {0, 255}
+        full[tv * 256:(tv + 1) * 256, tu * 256:(tu + 1) * 256] = m > 0
+    s = M.pixel_scores(full[:300, :600], truth, tol_px=2)
+    assert s["f1"] > 0.9                                          # the mosaic of mask tiles is the crack
+
+
+def test_refinement_beats_the_coarse_detections(tmp_path):
+    b, truth = make_bundle(tmp_path / "run", length_px=600)
+    for variant in ("yolo", "yolo+hfr"):
+        H.run_hfr(b, H.HfrOptions(variant=variant, progress=False), say=lambda m: None)
+        full = np.zeros((512, 768), bool)
+        for p in (b / "hfr" / "tiles").glob("*.png"):
+            tu, tv = int(p.stem[1:6]), int(p.stem[8:13])
+            full[tv * 256:(tv + 1) * 256, tu * 256:(tu + 1) * 256] = cv2.imread(str(p), 0) > 0
+        f1 = M.pixel_scores(full[:300, :600], truth)["f1"]
+        if variant == "yolo":
+            f1_yolo = f1
+    assert f1 > f1_yolo + 0.2
+
+
+def test_empty_road_is_a_valid_empty_result(tmp_path):
+    b, _ = make_bundle(tmp_path / "run", length_px=400, crack=False)
+    res = H.run_hfr(b, OPTS, say=lambda m: None)
+    geo, met = _load(b)
+    assert res.cracks == [] and geo["features"] == [] and met["run"]["count"] == 0
+    assert met["run"]["total_length_m"] == 0 and "No cracks found" in (b / "hfr" / "report.html").read_text()
+
+
+def test_no_detections_file_detects_afresh(tmp_path):
+    b, truth = make_bundle(tmp_path / "run", length_px=500, detections=False)
+    called = []
+
+    def detector(name):
+        called.append(name)
+        return lambda bgr: (cv2.GaussianBlur(bgr[..., 0], (0, 0), 3) < 135).astype(np.uint8) * 255
+
+    msgs = []
+    res = H.run_hfr(b, OPTS, say=msgs.append, detector=detector)
+    assert called == ["yolo"]
+    assert any("detections.jsonl: missing" in n for n in res.notes)
+    assert len(res.cracks) == 1
+    assert "afresh" in json.loads((b / "hfr" / "metrics.json").read_text())["seeds"]
+
+
+def test_no_detections_and_no_model_gives_empty_result_and_says_why(tmp_path):
+    b, _ = make_bundle(tmp_path / "run", length_px=300, detections=False)
+
+    def detector(name):
+        raise ModelError("models/crack-yolov8n-seg.onnx: missing")
+
+    msgs = []
+    res = H.run_hfr(b, OPTS, say=msgs.append, detector=detector)
+    assert res.cracks == [] and any("no yolo detector" in m for m in msgs)
+    _, met = _load(b)
+    assert met["run"]["count"] == 0 and any("no seeds" in n for n in met["notes"])
+
+
+def test_empty_detections_file_and_torn_lines(tmp_path):
+    b, _ = make_bundle(tmp_path / "run", length_px=500)
+    text = (b / "detections.jsonl").read_text()
+    (b / "detections.jsonl").write_text("not json\n" + text + '{"bbox": [1, 2')     # garbage + torn tail
+    res = H.run_hfr(b, OPTS, say=lambda m: None)
+    assert len(res.cracks) == 1 and any("2 unreadable line(s)" in n for n in res.notes)
+    (b / "detections.jsonl").write_text("")
+    res = H.run_hfr(b, OPTS, say=lambda m: None, detector=lambda n: (lambda bgr: np.zeros(bgr.shape[:2], np.uint8)))
+    assert any("no detections in the file" in n for n in res.notes) and res.cracks == []
+
+
+def test_bundle_without_strip_or_frames_gives_clear_message_and_empty_result(tmp_path):
+    b, _ = make_bundle(tmp_path / "run", length_px=300)
+    import shutil
+    shutil.rmtree(b / "strip")
+    msgs = []
+    res = H.run_hfr(b, OPTS, say=msgs.append)
+    assert any("no strip map yet; running `rover stitch" in m for m in msgs)
+    assert res.cracks == [] and (b / "hfr" / "report.html").exists()
+    res = H.run_hfr(b, H.HfrOptions(stitch_if_missing=False, progress=False), say=msgs.append)
+    assert any("strip.json: missing (run `rover stitch" in n for n in res.notes)
+
+
+def test_crashed_bundle_corrupt_strip_and_missing_folder(tmp_path):
+    b, _ = make_bundle(tmp_path / "run", length_px=300)
+    (b / "frames.csv").unlink()                                    # partial: core file gone
+    res = H.run_hfr(b, OPTS, say=lambda m: None)
+    assert any("partial bundle" in n for n in res.notes) and len(res.cracks) == 1
+    (b / "strip" / "strip.json").write_text("{broken")
+    res = H.run_hfr(b, OPTS, say=lambda m: None)
+    assert res.cracks == [] and any("unreadable strip description" in n for n in res.notes)
+    with pytest.raises(BundleError, match="not a bundle folder"):
+        H.run_hfr(tmp_path / "nope", OPTS)
+    with pytest.raises(RoverError, match="unknown variant"):
+        H.run_hfr(b, H.HfrOptions(variant="magic"))
+
+
+def test_cli_exit_codes(tmp_path, capsys):
+    b, _ = make_bundle(tmp_path / "run", length_px=300)
+    assert H.main([str(b), "--quiet"]) == 0
+    assert "1 crack(s)" in capsys.readouterr().out
+    assert H.main([str(tmp_path / "missing"), "--quiet"]) == 1
+    assert "not a bundle folder" in capsys.readouterr().err
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("morphology:\n  kk: 1\n")
+    assert H.main([str(b), "--quiet", "--config", str(bad)]) == 1
+    assert "morphology.kk" in capsys.readouterr().err
