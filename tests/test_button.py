@@ -92,7 +92,9 @@ def test_event_queue_is_bounded():
         assert b.dropped_events == 5
 
 
-@pytest.mark.skipif(os.path.exists("/dev/gpiochip0"), reason="this machine has real GPIO")
+@pytest.mark.skipif(os.path.exists("/dev/gpiochip0") or "GPIOZERO_PIN_FACTORY" in os.environ,
+                    reason="this machine has real GPIO or a chosen pin factory")
+@pytest.mark.filterwarnings("ignore::gpiozero.PinFactoryFallback")
 def test_real_gpio_without_hardware_is_a_clear_error():
     with pytest.raises(HardwareError, match="GPIO17"):
         ButtonInput(ButtonConfig(backend="gpio", pin=17))
