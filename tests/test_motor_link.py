@@ -233,3 +233,13 @@ def test_port_already_in_use_is_a_clear_error(link):
     _, server, _ = link
     with pytest.raises(SerialLinkError, match="cannot open"):
         SerialMotorController(server.device_path)
+
+
+def test_failsafe_is_armed_by_the_first_valid_packet():
+    vehicle = SimVehicle()
+    with SimMotorControllerServer(vehicle, failsafe_timeout_s=0.1) as server:
+        time.sleep(0.25)                # powered up, nobody connected yet: nothing to stop
+        assert server.failsafe_trips == 0
+        with SerialMotorController(server.device_path) as client:
+            client.heartbeat()
+            assert wait_for(lambda: server.failsafe_trips == 1, 0.5)
