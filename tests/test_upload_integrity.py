@@ -211,3 +211,40 @@ def test_bad_client_input_is_refused_clearly(tmp_path):
     with pytest.raises(Exception, match="unreadable upload state"):
         BundleUploader(altered, "http://127.0.0.1:1", "t").upload()
     assert (altered / "upload.json").read_text() == "{torn"
+
+
+@pytest.fixture
+def tiny_fs(tmp_path):
+    """A real 3 MiB filesystem (tmpfs); needs the right to mount, skipped elsewhere."""
+    mnt = tmp_path / "tiny"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(mnt)], capture_output=True)
+    if r.returncode != 0:
+        pytest.skip("cannot mount a tiny tmpfs here (needs root)")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", str(mnt)], check=True)
+
+
+def test_real_disk_full_mid_chunk_is_507_and_cut_back_to_the_acknowledged_offset(tmp_path, tiny_fs):
+    bundle = make_bundle(tmp_path / "runs", "rover01", total_mb=5.0, seed=40)
+    tokens = write_tokens(tmp_path / "tokens.txt")
+    data = tiny_fs / "data"
+    with IngestProcess(data, tokens, None, "--no-worker", "--min-free-mb", "0") as srv:
+        with pytest.raises(UploadError, match=r"507 Insufficient Storage\): server disk full: No space left"):
+            BundleUploader(bundle, srv.url, TOKENS["rover01"], chunk_bytes=256 * 1024).upload()
+    assert files_under(data / "bundles") == []
+    uploads = [p for p in (data / "partial").iterdir()]
+    assert uploads and all(not p.name.startswith(".") for p in uploads)
+    for u in uploads:                  # no torn bytes beyond what was acknowledged
+        assert (u / "data").stat().st_size == json.loads((u / "info.json").read_text())["offset"]
+
+
+def test_free_space_reserve_refuses_before_any_byte_is_stored(tmp_path):
+    bundle = make_bundle(tmp_path / "runs", "rover01", total_mb=0.1, seed=41)
+    with IngestProcess(tmp_path / "data", write_tokens(tmp_path / "tokens.txt"), None, "--no-worker",
+                       "--min-free-mb", "100000000") as srv:
+        with pytest.raises(UploadError, match="server disk nearly full"):
+            BundleUploader(bundle, srv.url, TOKENS["rover01"]).upload()
+    assert files_under(tmp_path / "data" / "partial") == [] and files_under(tmp_path / "data" / "bundles") == []

@@ -149,6 +149,7 @@ class BundleUploader:
 
     def _check_status(self, resp: aiohttp.ClientResponse, what: str, text: str = "") -> None:
         s = resp.status
+        text = str(_json_or_empty(text).get("error") or text[:200])
         if s in (401, 403):
             raise AuthError(f"{what}: the server refused the token ({s})")
         if s in (404, 410):

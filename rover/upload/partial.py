@@ -16,7 +16,7 @@ import os
 import shutil
 import time
 import uuid
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import AsyncIterator
 
@@ -50,11 +50,15 @@ class UploadInfo:
 
 def write_json_atomic(path: Path, obj: object) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
-    with tmp.open("w") as fh:
-        json.dump(obj, fh)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    try:
+        with tmp.open("w") as fh:
+            json.dump(obj, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def _hash_file(path: Path) -> str:
@@ -233,11 +237,11 @@ class PartialStore:
                     raise Refused(460, "Upload-Checksum does not match the chunk: chunk discarded, send it again")
                 fh.flush()
                 os.fsync(fh.fileno())
-            info.offset = offset + written
-            info.updated_s = time.time()
-            if info.complete:
-                info.sha256 = await asyncio.to_thread(_hash_file, path)
-            self._save(info)
+            done = replace(info, offset=offset + written, updated_s=time.time())
+            if done.complete:
+                done.sha256 = await asyncio.to_thread(_hash_file, path)
+            self._save(done)          # only a saved offset counts as acknowledged
+            info.offset, info.updated_s, info.sha256 = done.offset, done.updated_s, done.sha256
             ok = True
         except OSError as e:
             if e.errno in (errno.ENOSPC, errno.EDQUOT):
