@@ -44,6 +44,8 @@ operator:
 pose:
   imu: none  # heading source; 'none' = the fixed heading (one of none, sim)
   fixed_heading_rad: 0.0  # heading when no IMU is configured (range [-3.1416, 3.1416])
+  sim_imu_bias_drift_rad_per_s: 0.0002  # simulated IMU: gyro bias (heading drift rate) (range [0.0, 0.1])
+  sim_imu_noise_rad: 0.001  # simulated IMU: white heading noise (range [0.0, 0.5])
 
 run:
   speed_mps: 0.5  # fixed driving speed (range [0.05, 3.0])
