@@ -48,7 +48,21 @@ class _Photo:
 
 
 def _load_photos(photos_dir: Path, scale: float) -> list[_Photo]:
-    photos_dir = Path(photos_dir)
+    photos_dir = Path(photos_dir).resolve()
+    key = (str(photos_dir), float(scale))
+    hit = _PHOTO_CACHE.get(key)
+    if hit is None:
+        hit = _PHOTO_CACHE[key] = _read_photos(photos_dir, scale)
+        while len(_PHOTO_CACHE) > 3:
+            _PHOTO_CACHE.pop(next(iter(_PHOTO_CACHE)))
+    return hit
+
+
+# prepared photo sets, shared by every road of a process (roads only read them)
+_PHOTO_CACHE: dict[tuple[str, float], list[_Photo]] = {}
+
+
+def _read_photos(photos_dir: Path, scale: float) -> list[_Photo]:
     masks_dir = photos_dir.parent / "masks"
     files = sorted(p for p in photos_dir.glob("*") if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
     if not photos_dir.is_dir() or not files:

@@ -60,8 +60,10 @@ class ShadowField:
         self._cache: dict[tuple[int, int], np.ndarray] = {}
 
     def _blobs(self, k: int) -> list[tuple[float, float, float]]:
+        if k < 0:
+            return []
         rng = np.random.default_rng([self.seed, k, 777])
-        if k < 0 or rng.random() < 0.45:      # stretches without trees
+        if rng.random() < 0.45:               # stretches without trees
             return []
         sec_m = self.sec_cols * self.r_m
         cx = self.road.x_start_m + (k + rng.random()) * sec_m

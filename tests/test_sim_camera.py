@@ -1,0 +1,252 @@
+"""The simulated camera: geometry against CameraModel, blur, noise, pacing, faults, truth."""
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from drivers.camera_sim import SimCamera
+from drivers.sim.render import CameraPose, GroundRenderer
+from drivers.sim.road import VirtualRoad
+from drivers.sim.sensor import ShadowField
+from drivers.sim.truth import load_truth
+from drivers.sim.vehicle import SimVehicle
+from rover.config import RoverConfig, SimCameraConfig, SimRoadConfig, load_config
+from rover.errors import CameraError, CameraStallError
+from vision.camera_model import CameraModel
+
+
+class Clock:
+    def __init__(self):
+        self.t_ns = 5_000_000_000
+
+    def __call__(self) -> int:
+        return self.t_ns
+
+    def advance(self, s: float) -> None:
+        self.t_ns += int(s * 1e9)
+
+
+def make_cfg(tmp_path=None, **cam) -> RoverConfig:
+    over = {"camera": {"width": 320, "height": 240, "fps": 20.0},
+            "sim": {"road": {"length_m": 8.0, "width_m": 2.0, "resolution_mm": 2.0, "seed": 5},
+                    "camera": {"noise_sigma": 0.0, "vibration_pitch_deg": 0.0, "vibration_height_mm": 0.0,
+                               "exposure_drift": 0.0, "motion_blur": False, **cam},
+                    "motor": {"accel_mps2": 10.0}}}
+    if tmp_path is not None:
+        over["sim"]["truth_dir"] = str(tmp_path / "truth")
+    return load_config(None, over)
+
+
+@pytest.fixture(scope="module")
+def road() -> VirtualRoad:
+    return VirtualRoad(make_cfg().sim.road)
+
+
+def magenta_centroid(img: np.ndarray) -> np.ndarray:
+    b, g, r = (img[..., i].astype(float) for i in range(3))
+    w = np.clip((b + r) / 2 - g - 40, 0, None)
+    assert w.sum() > 0, "marker not visible"
+    ys, xs = np.mgrid[0:img.shape[0], 0:img.shape[1]]
+    return np.array([(w * xs).sum() / w.sum(), (w * ys).sum() / w.sum()])
+
+
+def expected_pixel(model: CameraModel, pose, xy) -> np.ndarray:
+    return model.project_ground(np.array([xy]), (pose.x_m, pose.y_m, pose.z_m), pose.heading_rad,
+                                pose.pitch_deg - model.tilt_deg)[0]
+
+
+@pytest.mark.parametrize("vibrate", [False, True])
+def test_painted_marker_lands_at_project_ground_pixel(vibrate):
+    cfg = make_cfg(vibration_pitch_deg=1.0 if vibrate else 0.0, vibration_height_mm=10.0 if vibrate else 0.0)
+    road = VirtualRoad(cfg.sim.road)
+    clock = Clock()
+    vehicle = SimVehicle(cfg.sim.motor, seed=1, clock=clock)
+    markers = [(0.45, 0.06), (0.25, -0.15), (0.8, 0.3)]
+    for xy in markers:
+        road.paint_disc(xy, 0.008, (255, 0, 255))
+    with SimCamera(cfg, vehicle, clock=clock, pace=False, road=road) as cam:
+        cam.start()
+        vehicle.command_speed(0.3)
+        for _ in range(3):
+            clock.advance(0.05)
+            frame = cam.capture(1.0)
+        pose = cam.history[-1].pose
+        assert pose.x_m > 0.0 and (not vibrate or abs(pose.pitch_deg - 30.0) > 1e-3)
+        for xy in markers:
+            exp = expected_pixel(cam.camera_model(), pose, xy)
+            half = 14
+            u, v = int(round(exp[0])), int(round(exp[1]))
+            patch = frame.image[v - half:v + half + 1, u - half:u + half + 1]
+            found = magenta_centroid(patch) + (u - half, v - half)
+            assert np.linalg.norm(found - exp) < 1.0, (xy, found, exp)
+
+
+def test_motion_blur_grows_with_speed(road):
+    cfg = make_cfg()
+    model = CameraModel.default(320, 240)
+    renderer = GroundRenderer(model, road)
+    pose = CameraPose(1.0, 0.0, 0.6, 0.0, 30.0)
+    ratios = []
+    for speed in (0.0, 1.0, 2.5):                     # 0, 4 and 10 texture px in an 8 ms exposure
+        gray = cv2.cvtColor(renderer.render(pose, speed, 0.008), cv2.COLOR_BGR2GRAY).astype(float)
+        along = np.abs(np.diff(gray, axis=0)).mean()  # travel runs up the image
+        across = np.abs(np.diff(gray, axis=1)).mean()
+        ratios.append(along / across)
+    assert ratios[0] > ratios[1] > ratios[2]
+    assert ratios[2] < 0.7 * ratios[0]
+    # the camera passes the vehicle's true speed and its exposure to the renderer
+    cfg = make_cfg(motion_blur=True)
+    # exposure x gain as nominal, so the frame is exactly the optical image times the vignetting
+    cfg = dataclasses.replace(cfg, camera=dataclasses.replace(cfg.camera, exposure_us=4000, analogue_gain=1.0))
+    clock = Clock()
+    vehicle = SimVehicle(cfg.sim.motor, clock=clock)
+    vehicle.command_speed(2.5)
+    clock.advance(1.0)
+    with SimCamera(cfg, vehicle, clock=clock, pace=False, road=road) as cam:
+        cam.start()
+        img = cam.capture(1.0).image
+        pose = cam.history[-1].pose
+    assert vehicle.state_at(clock()).speed_mps == pytest.approx(2.5)
+    sharp = GroundRenderer(model, road).render(pose, 0.0, 0.004)
+    blurred = GroundRenderer(model, road).render(pose, 2.5, 0.004)
+    vig = renderer.vignette[..., None]
+    err_blurred = np.abs(img.astype(float) - blurred * vig).mean()
+    err_sharp = np.abs(img.astype(float) - sharp * vig).mean()
+    assert err_blurred < 1.0 < err_sharp
+
+
+def test_sensor_noise_has_the_configured_sigma(road):
+    stats = {}
+    for sigma in (0.0, 5.0):
+        cfg = make_cfg(noise_sigma=sigma)
+        clock = Clock()
+        with SimCamera(cfg, SimVehicle(cfg.sim.motor, clock=clock), clock=clock, pace=False, road=road) as cam:
+            cam.start()
+            a = cam.capture(1.0).image.astype(float)
+            clock.advance(0.05)
+            b = cam.capture(1.0).image.astype(float)
+        stats[sigma] = (a - b).std()
+    assert stats[0.0] == 0.0                       # standing still, no noise: identical frames
+    assert 5.0 * np.sqrt(2) * 0.85 < stats[5.0] < 5.0 * np.sqrt(2) * 1.15
+
+
+def test_real_clock_pacing_timestamps_and_late_reader(road):
+    cfg = make_cfg()
+    vehicle = SimVehicle(cfg.sim.motor)
+    with SimCamera(cfg, vehicle, road=road) as cam:
+        cam.start()
+        frames = [cam.capture(1.0) for _ in range(4)]
+        seqs = [f.seq for f in frames]
+        assert seqs == list(range(seqs[0], seqs[0] + 4))
+        assert set(np.diff([f.t_ns for f in frames])) == {50_000_000}          # exactly 1/fps
+        for rec in list(cam.history)[-4:]:
+            assert rec.delivered_ns >= rec.t_ns + cfg.camera.exposure_us * 1000   # never before it exists
+        time.sleep(0.3)                                                        # nobody reads: sensor moves on
+        late = cam.capture(1.0)
+        assert late.seq - frames[-1].seq >= 4
+        assert late.image.shape == (240, 320, 3) and late.image.dtype == np.uint8
+
+
+def test_faults_stall_drop_corrupt(road):
+    cfg = make_cfg()
+    with SimCamera(cfg, SimVehicle(cfg.sim.motor), road=road) as cam:
+        cam.start()
+        first = cam.capture(1.0)
+        cam.drop_next(2)
+        after_drop = cam.capture(1.0)
+        assert after_drop.seq == first.seq + 3
+        cam.corrupt_next()
+        bad = cam.capture(1.0)
+        good = cam.capture(1.0)
+        assert cam.history[-2].corrupt and not cam.history[-1].corrupt
+        assert np.abs(bad.image.astype(int) - good.image.astype(int)).mean() > 30
+        cam.stall(0.5)
+        t = time.monotonic()
+        with pytest.raises(CameraStallError):
+            cam.capture(0.15)
+        assert time.monotonic() - t >= 0.14                                     # it waited its timeout
+        resumed = cam.capture(1.0)
+        assert resumed.seq > good.seq + 5                                       # frames of the stall are gone
+        assert [h.seq for h in cam.history][-1] == resumed.seq
+
+
+def test_offline_stall_on_a_virtual_clock(road):
+    cfg = make_cfg()
+    clock = Clock()
+    with SimCamera(cfg, SimVehicle(cfg.sim.motor, clock=clock), clock=clock, pace=False, road=road) as cam:
+        cam.start()
+        cam.capture(1.0)
+        cam.stall(2.0)
+        with pytest.raises(CameraStallError):
+            cam.capture(0.5)
+        clock.advance(1.8)
+        assert cam.capture(0.5).seq == 40                                       # first slot after the stall
+
+
+def test_capture_before_start_is_an_error(road):
+    cfg = make_cfg()
+    with SimCamera(cfg, SimVehicle(cfg.sim.motor), road=road) as cam:
+        with pytest.raises(CameraError, match="before start"):
+            cam.capture(0.1)
+
+
+def test_camera_model_from_yaml(tmp_path, road):
+    m = CameraModel.default(640, 480, hfov_deg=60, tilt_deg=25, height_m=0.5)
+    m.save(tmp_path / "cam.yaml")
+    cfg = make_cfg(model=str(tmp_path / "cam.yaml"))
+    with SimCamera(cfg, SimVehicle(cfg.sim.motor), road=road) as cam:
+        got = cam.camera_model()
+        assert (got.width, got.height) == (320, 240)             # scaled to the configured frame size
+        assert got.tilt_deg == 25 and got.height_m == 0.5
+        assert np.allclose(got.K[0, 0], m.K[0, 0] / 2)
+
+
+def test_truth_files(tmp_path, road):
+    cfg = make_cfg(tmp_path)
+    clock = Clock()
+    vehicle = SimVehicle(cfg.sim.motor, clock=clock)
+    cam = SimCamera(cfg, vehicle, clock=clock, pace=False, road=road)
+    with cam:
+        cam.start()
+        vehicle.command_speed(0.5)
+        seqs = []
+        for _ in range(6):
+            clock.advance(0.05)
+            seqs.append(cam.capture(1.0).seq)
+        # the true-pose log is flushed per frame, readable while the camera runs
+        lines = (tmp_path / "truth" / "frames.csv").read_text().splitlines()
+        assert len(lines) == 7
+    truth = load_truth(tmp_path / "truth")
+    assert list(truth.frames["seq"]) == seqs
+    assert np.allclose(truth.frames["x_m"], [h.pose.x_m for h in cam.history], atol=1e-6)
+    lo, hi = truth.x_range_m
+    assert lo <= 0.0 and hi >= 1.0
+    tex, mask = truth.texture(0.0, 1.0)
+    rtex, rmask = road.texture(0.0, 1.0)
+    assert np.array_equal(mask, rmask)
+    assert np.abs(tex.astype(int) - rtex.astype(int)).mean() < 3             # JPEG of the same texture
+
+
+def test_shadow_field_is_world_fixed_and_mottled(road):
+    a = ShadowField(road, seed=5)
+    b = ShadowField(road, seed=5)
+    found = None
+    for k in range(road.n_sections - 1):
+        w = a.window(k, k + 1)
+        if w.min() < 0.6:
+            found = k
+            break
+    assert found is not None, "no tree shadow on the road"
+    assert np.array_equal(a.window(found, found + 1), b.window(found, found + 1))
+    w = a.window(found, found + 1)
+    assert w.max() == pytest.approx(1.0) and 0.4 < w.min() < 0.5
+    cfg = make_cfg(shadows=True)
+    clock = Clock()
+    vehicle = SimVehicle(cfg.sim.motor, clock=clock)
+    with SimCamera(cfg, vehicle, clock=clock, pace=False, road=road) as cam:
+        cam.start()
+        assert cam.capture(1.0).image.shape == (240, 320, 3)
