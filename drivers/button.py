@@ -40,7 +40,7 @@ class ButtonInput(OperatorInput):
         try:
             self._button = gpiozero.Button(cfg.pin, pull_up=True, hold_time=cfg.hold_s,
                                            bounce_time=cfg.bounce_s or None, pin_factory=pin_factory)
-        except gpiozero.GPIOZeroError as e:
+        except (gpiozero.GPIOZeroError, OSError) as e:     # OSError: /dev/gpiochip* permissions
             raise HardwareError(f"button on GPIO{cfg.pin}: {e}") from e
 
     def start(self) -> None:

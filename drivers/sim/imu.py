@@ -63,3 +63,9 @@ class SimImu:
 
     def close(self) -> None:
         """Nothing to release; here so every driver closes the same way."""
+
+    def __enter__(self) -> "SimImu":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
