@@ -153,7 +153,7 @@ class StitchConfig:
     tile_px: int = opt(1024, min=64, max=8192, help="strip tile size, px")
     cache_tiles: int = opt(8, min=2, max=256, help="strip tiles held in memory")
     stretch_px: int = opt(1024, min=64, max=100000, help="finished strip handed to the detector in stretches of this many columns")
-    flush_every: int = opt(20, min=1, max=100000, help="write tiles, strip.json and trajectory.csv every N frames")
+    flush_every: int = opt(50, min=1, max=100000, help="write tiles, strip.json and trajectory.csv every N frames")
 
 
 @dataclass
