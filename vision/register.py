@@ -77,7 +77,8 @@ class Registrar:
         if len(new.xy) < p.min_inliers or len(prev.xy) < p.min_inliers:
             return Registration(False, f"too few keypoints ({len(new.xy)}/{len(prev.xy)})", None, None, 0, 0)
         guess = _apply(predicted, new.xy)
-        d2 = ((guess[:, None, :] - prev.xy[None, :, :]) ** 2).sum(axis=2)
+        # |a - b|^2 expanded: no (N, M, 2) temporary
+        d2 = (guess ** 2).sum(1)[:, None] + (prev.xy ** 2).sum(1)[None, :] - 2.0 * guess @ prev.xy.T
         mask = (d2 <= p.search_radius_px ** 2).astype(np.uint8)
         pairs = self._matcher.knnMatch(new.desc, prev.desc, k=2, mask=mask)
         good = []

@@ -110,6 +110,7 @@ class Stitcher:
         o = self.rect.origin_bev
         self.H0 = np.array([[1.0, 0, -o[0]], [0, 1.0, -o[1]], [0, 0, 1.0]])
         self._ref: _Ref | None = None
+        self.last_registration = None
         self._last_t_ns: int | None = None
         self._last_index: int | None = None
         self._odo_k = 1.0                                    # strip px per odometry px, learnt
@@ -203,6 +204,7 @@ class Stitcher:
             pl = Placement(index, t_ns, ref.H @ pred, fallback=True, reason=note + problem)
             return pl
         reg = self.registrar.register(feats, ref.features, pred, self.centre_px)
+        self.last_registration = (ref.index, reg)     # for benchmarks and debugging
         if reg.ok:
             T, reason, fallback = reg.rigid, note.rstrip("; "), False
             d_odo = (odo_m - ref.odo_m) * 1000.0 / self.cfg.mm_per_px

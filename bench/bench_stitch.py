@@ -1,0 +1,235 @@
+"""Stitching benchmark (issue 3): speed per frame, pairwise registration error, drift, ground-point
+localisation, peak RSS against run length, and OpenCV's cv2.Stitcher (SCANS) on the same frames.
+
+    .venv/bin/python -m bench.bench_stitch --distances 10 30 --peer-m 4
+
+Each measurement runs in its own subprocess (peak RSS per measurement). Simulated bundles are
+rendered once into --work (default /tmp/bench_stitch) by drivers.sim.offline.render_bundle.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def bundle_for(work: Path, distance_m: float) -> Path:
+    from drivers.sim.offline import render_bundle
+    from rover.config import RoverConfig
+    out = work / f"run_{distance_m:g}m"
+    if (out / "done").exists():
+        return Path((out / "done").read_text())
+    cfg = RoverConfig()
+    cfg.sim.road.length_m = distance_m + 5
+    b = Path(render_bundle(cfg, out, distance_m, 0.5))
+    (out / "done").write_text(str(b))
+    return b
+
+
+# ---- truth helpers -------------------------------------------------------------------
+def true_bev_homography(rect, cam, pose_new, pose_prev, grid):
+    """Where BEV px ``grid`` of the new frame truly lie in the previous frame's BEV (true camera poses)."""
+    from vision.camera_model import camera_axes_in_vehicle, rot_z
+    import cv2
+    m1, m2 = cv2.convertMaps(rect._map1, rect._map2, cv2.CV_32FC1)
+    c, r = grid[:, 0].astype(int), grid[:, 1].astype(int)
+    q = np.stack([m1[r, c], m2[r, c]], 1).astype(np.float64)
+    n = cam.undistort_points(q)
+    x, y, z, h, pitch = pose_new
+    R = rot_z(h) @ camera_axes_in_vehicle(pitch)
+    rays = np.c_[n, np.ones(len(n))] @ R.T
+    s = z / -rays[:, 2]
+    ground = np.array([x, y]) + rays[:, :2] * s[:, None]
+    xp, yp, zp, hp, pp = pose_prev
+    uv = cam.project_ground(ground, (xp, yp, zp), hp, pp - cam.tilt_deg)
+    und = cam.undistort_points(uv)
+    und_px = und @ cam.K[:2, :2].T + cam.K[:2, 2]
+    b = np.c_[und_px, np.ones(len(und_px))] @ rect.H_rect.T
+    return b[:, :2] / b[:, 2:3]
+
+
+def measure_ours(bundle: Path, localise: bool) -> dict:
+    import cv2
+    cv2.setNumThreads(1)
+    from drivers.sim.truth import load_truth
+    from rover.bundle import BundleReader
+    from rover.config import RoverConfig
+    from vision.cli import odometry_at
+    from vision.register import apply_h
+    from vision.stitch import Stitcher
+    rd = BundleReader(bundle)
+    cam, frames = rd.camera(), rd.frames()
+    truth = load_truth(bundle / "sim")
+    tf = truth.frames
+    tpose = {int(t): (x, y, z, hd, p) for t, x, y, z, hd, p in
+             zip(tf["t_ns"], tf["x_m"], tf["y_m"], tf["z_m"], tf["heading_rad"], tf["pitch_deg"])}
+    odo = odometry_at(rd.speed(), np.array([f.t_ns for f in frames]))
+    cfg = RoverConfig().vision.stitch
+    out = bundle.parent / "bench_strip"
+    out.mkdir(exist_ok=True)
+    times, err_h, err_rigid = [], [], []
+    t_of = {}
+    with Stitcher(cfg, cam, out) as st:
+        gx, gy = np.meshgrid(np.linspace(10, st.rect.width - 11, 10), np.linspace(10, st.rect.height - 11, 10))
+        grid = np.stack([gx.ravel(), gy.ravel()], 1)
+        for k, rec in enumerate(frames):
+            img = rd.read_image(rec)
+            t0 = time.perf_counter()
+            st.add(rec.index, rec.t_ns, img, float(odo[k]))
+            times.append(time.perf_counter() - t0)
+            t_of[rec.index] = rec.t_ns
+            lr = st.last_registration
+            if lr is not None and k > 0 and lr[1].ok:
+                prev_idx, reg = lr
+                true = true_bev_homography(st.rect, cam, tpose[rec.t_ns], tpose[t_of[prev_idx]], grid)
+                err_h.append(np.median(np.linalg.norm(apply_h(reg.H, grid) - true, axis=1)))
+                err_rigid.append(np.median(np.linalg.norm(apply_h(reg.rigid, grid) - true, axis=1)))
+        counts = dict(st.counts)
+    traj = np.loadtxt(out / "strip" / "trajectory.csv", delimiter=",", skiprows=1, ndmin=2)
+    tx = np.array([tpose[int(t)][0] for t in traj[:, 1]])
+    ty = np.array([tpose[int(t)][1] for t in traj[:, 1]])
+    dist_true = np.array([float(np.interp(t, tf["t_ns"], tf["distance_m"])) for t in traj[:, 1]])
+    pos_err = np.hypot(traj[:, 2] - tx, traj[:, 3] - ty)
+    odo_frames = np.array([float(odo[k]) for k in range(len(frames))])
+    drift = {}
+    for d in (10.0, 30.0, 100.0):
+        if dist_true[-1] >= d - 0.05:
+            k = int(np.argmin(np.abs(dist_true - d)))
+            drift[f"{d:g}m"] = {"ours_pct": 100 * pos_err[k] / dist_true[k],
+                                "odometry_pct": 100 * abs((odo_frames[k] - odo_frames[0]) - dist_true[k]) / dist_true[k]}
+    res = {"frames": len(frames), "counts": counts,
+           "ms_per_frame_median": 1000 * float(np.median(times[1:])),
+           "ms_per_frame_p95": 1000 * float(np.percentile(times[1:], 95)),
+           "pair_err_h_px_median": float(np.median(err_h)), "pair_err_h_px_p95": float(np.percentile(err_h, 95)),
+           "pair_err_rigid_px_median": float(np.median(err_rigid)),
+           "pair_err_rigid_px_p95": float(np.percentile(err_rigid, 95)),
+           "final_pos_err_mm": 1000 * float(pos_err[-1]), "max_pos_err_mm": 1000 * float(pos_err.max()),
+           "drift": drift}
+    if localise:
+        res["localise_mm"] = localisation_error(out, truth, float(tx[-1]))
+    return res
+
+
+def localisation_error(out: Path, truth, x_end: float) -> dict:
+    """Ground points read from the strip vs where the true texture has them (template search)."""
+    import cv2
+    from vision.strip_store import StripStore
+    s = StripStore.open(out)
+    errs = []
+    for x in np.arange(0.6, x_end - 0.2, max(0.5, x_end / 40)):
+        for y in (-0.2, 0.0, 0.2):
+            u, v = s.run_to_pixel(np.array([[x, y]]))[0].round().astype(int)
+            patch, valid = s.read_region(u - 40, v - 40, u + 41, v + 41)
+            if not valid.all():
+                continue
+            tex, _ = truth.texture(x - 0.2, x + 0.2)
+            tu, tv = truth.ground_to_texture_px(np.array([[x, y]]), x - 0.2)[0].round().astype(int)
+            search = tex[tv - 100:tv + 101, tu - 100:tu + 101]
+            r = cv2.matchTemplate(cv2.cvtColor(search, cv2.COLOR_BGR2GRAY), cv2.cvtColor(patch, cv2.COLOR_BGR2GRAY),
+                                  cv2.TM_CCOEFF_NORMED)
+            _, score, _, loc = cv2.minMaxLoc(r)
+            if score > 0.4:
+                errs.append(math.hypot(loc[0] - 60, loc[1] - 60) * truth.r_m * 1000)
+    return {"points": len(errs), "median": float(np.median(errs)), "max": float(np.max(errs))}
+
+
+def measure_peer(bundle: Path, distance_m: float, mode: str) -> dict:
+    """cv2.Stitcher in SCANS mode on every 2nd frame of the first ``distance_m`` (raw or rectified)."""
+    import cv2
+    cv2.setNumThreads(1)
+    from drivers.sim.truth import load_truth
+    from rover.bundle import BundleReader
+    from rover.config import RoverConfig
+    from vision.rectify import Rectifier
+    rd = BundleReader(bundle)
+    cam, frames = rd.camera(), rd.frames()
+    truth = load_truth(bundle / "sim")
+    tf = truth.frames
+    n = int(distance_m / 0.05) + 1
+    sel = frames[:n:2]
+    rect = Rectifier(cam, 1.0, RoverConfig().vision.stitch.footprint_far_m) if mode == "rectified" else None
+    imgs = [rd.read_image(r) for r in sel]
+    if rect is not None:
+        imgs = [rect.warp(im) for im in imgs]
+    t0 = time.perf_counter()
+    stitcher = cv2.Stitcher.create(cv2.Stitcher_SCANS)
+    try:
+        status, pano = stitcher.stitch(imgs)
+    except cv2.error as e:
+        status, pano = -1, None
+        print(f"cv2.Stitcher raised: {e}", file=sys.stderr)
+    dt = time.perf_counter() - t0
+    res = {"mode": mode, "frames": len(imgs), "seconds": dt, "status": int(status), "success": status == 0}
+    if status == 0 and rect is not None:
+        d_true = float(np.interp(sel[-1].t_ns, tf["t_ns"], tf["distance_m"]) - np.interp(sel[0].t_ns, tf["t_ns"], tf["distance_m"]))
+        expected_px = (d_true + rect.footprint.x_far_m - rect.footprint.x_near_m) * 1000
+        res["length_err_pct"] = 100 * abs(pano.shape[1] - expected_px) / (d_true * 1000)
+        res["pano_shape"] = list(pano.shape[:2])
+    elif status == 0:
+        res["pano_shape"] = list(pano.shape[:2])
+        res["length_err_pct"] = None       # raw frames: no metric scale to compare against
+    return res
+
+
+def child(args) -> None:
+    bundle = Path(args.bundle)
+    if args.what == "ours":
+        r = measure_ours(bundle, args.localise)
+    else:
+        r = measure_peer(bundle, args.peer_m, args.what)
+    # VmHWM: this process's own peak RSS (wait4's ru_maxrss would include the parent at fork time)
+    hwm = next(l for l in Path("/proc/self/status").read_text().splitlines() if l.startswith("VmHWM"))
+    r["peak_rss_mb"] = int(hwm.split()[1]) / 1024
+    print("RESULT " + json.dumps(r))
+
+
+def run_child(argv: list[str]) -> dict:
+    proc = subprocess.Popen([sys.executable, "-m", "bench.bench_stitch", "--child", *argv],
+                            stdout=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[1])
+    t0 = time.perf_counter()
+    _, status, ru = os.wait4(proc.pid, 0)
+    out = proc.stdout.read()
+    line = next((l for l in out.splitlines() if l.startswith("RESULT ")), None)
+    r = json.loads(line[7:]) if line else {"error": f"exit status {status}", "success": False}
+    r["wall_s"] = time.perf_counter() - t0
+    return r
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--distances", type=float, nargs="+", default=[10, 30])
+    ap.add_argument("--peer-m", type=float, default=4.0, help="stretch given to cv2.Stitcher")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/bench_stitch"))
+    ap.add_argument("--child", action="store_true")
+    ap.add_argument("--what", default="ours")
+    ap.add_argument("--bundle")
+    ap.add_argument("--localise", action="store_true")
+    args = ap.parse_args()
+    if args.child:
+        child(args)
+        return
+    args.work.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for d in args.distances:
+        b = bundle_for(args.work, d)
+        results[f"ours_{d:g}m"] = run_child(["--what", "ours", "--bundle", str(b)] + (["--localise"] if d >= 30 else []))
+        print(json.dumps({f"ours_{d:g}m": results[f"ours_{d:g}m"]}), flush=True)
+    b = bundle_for(args.work, max(args.distances))
+    for mode in ("raw", "rectified"):
+        results[f"cv2_{mode}"] = run_child(["--what", mode, "--bundle", str(b), "--peer-m", str(args.peer_m)])
+        print(json.dumps({f"cv2_{mode}": results[f"cv2_{mode}"]}), flush=True)
+    results["ours_peer_stretch"] = run_child(["--what", "ours", "--bundle", str(bundle_for(args.work, args.peer_m))])
+    print(json.dumps({"ours_peer_stretch": results["ours_peer_stretch"]}), flush=True)
+    (args.work / "results.json").write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()
