@@ -115,8 +115,9 @@ class SerialMotorController(MotorController):
                     self._write(frame)
                     reply = self._await_reply(seq, cmd)
                     if reply is not None:
+                        checked = self._check_reply(reply, cmd)     # a NACK raises here
                         self._record(record_t, name, args, True)
-                        return self._check_reply(reply, cmd)
+                        return checked
             except BaseException:
                 self._record(record_t, name, args, False)
                 raise

@@ -154,6 +154,7 @@ def test_refused_commands_raise_a_clear_error(link):
     with pytest.raises(ProtocolError, match="finite"):
         client.set_speed(float("inf"))
     assert [r.command for r in server.history] == ["SET_SPEED"]     # inf never left the client
+    assert [(r.command, r.acked) for r in client.history] == [("set_speed", False)]
 
 
 def test_unknown_command_and_bad_payload_are_nacked():
