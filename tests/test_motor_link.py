@@ -244,3 +244,15 @@ def test_failsafe_is_armed_by_the_first_valid_packet():
         with SerialMotorController(server.device_path) as client:
             client.heartbeat()
             assert wait_for(lambda: server.failsafe_trips == 1, 0.5)
+
+
+def test_retransmission_recovers_a_briefly_cut_link():
+    vehicle = SimVehicle()
+    with SimMotorControllerServer(vehicle) as server, \
+            SerialMotorController(server.device_path, ack_timeout_s=0.05, retries=8) as client:
+        server.sever()
+        threading.Timer(0.12, server.restore).start()
+        client.heartbeat()              # lost tries are re-sent until the wire is back
+        assert client.retransmissions >= 2
+        assert client.history[-1].acked
+        assert [r.command for r in server.history] == ["HEARTBEAT"]   # executed once: earlier tries were lost
