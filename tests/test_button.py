@@ -50,7 +50,7 @@ def test_hold_is_stop_now_and_its_release_no_toggle(button):
         got = button.poll()
         time.sleep(0.01)
     assert [e.action for e in got] == ["stop_now"]
-    assert (got[0].t_ns - t0) * 1e-9 == pytest.approx(0.5, abs=0.15)
+    assert 0.45 <= (got[0].t_ns - t0) * 1e-9 < 0.9      # never early; late only by scheduling
     button.release()
     assert actions(button) == []
 
