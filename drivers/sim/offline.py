@@ -39,23 +39,25 @@ class VirtualClock:
 
 
 class Odometer:
-    """Wheel odometry of the simulated controller: scale bias, speed noise, integrated distance."""
+    """Wheel odometry of the simulated controller: scale bias, speed noise.
+
+    Encoders count the true path with a scale error; the noise of each speed reading also
+    enters the distance (a random walk), as slip and quantisation do on a real vehicle.
+    """
 
     def __init__(self, bias: float, noise_mps: float, seed: int):
         self.bias = bias
         self.noise = noise_mps
         self._rng = np.random.default_rng([seed, 8080])
-        self.distance_m = 0.0
+        self._walk_m = 0.0
         self._t_ns: int | None = None
 
-    def sample(self, t_ns: int, true_speed_mps: float) -> tuple[float, float]:
-        v = true_speed_mps * (1.0 + self.bias)
-        if true_speed_mps != 0.0:
-            v += float(self._rng.normal(0.0, self.noise))
+    def sample(self, t_ns: int, true_speed_mps: float, true_distance_m: float) -> tuple[float, float]:
+        n = float(self._rng.normal(0.0, self.noise)) if true_speed_mps != 0.0 else 0.0
         if self._t_ns is not None:
-            self.distance_m += v * (t_ns - self._t_ns) * 1e-9
+            self._walk_m += n * (t_ns - self._t_ns) * 1e-9
         self._t_ns = t_ns
-        return v, self.distance_m
+        return true_speed_mps * (1.0 + self.bias) + n, true_distance_m * (1.0 + self.bias) + self._walk_m
 
 
 def render_bundle(cfg: RoverConfig, out_dir: str | Path, distance_m: float, speed_mps: float = 0.5) -> Path:
@@ -92,7 +94,8 @@ def render_bundle(cfg: RoverConfig, out_dir: str | Path, distance_m: float, spee
             t_frame = T0_NS + index * period_ns
             while t_odo <= t_frame:                       # odometry replies up to this frame
                 clock.t_ns = t_odo
-                v, d = odo.sample(t_odo, vehicle.state_at(t_odo).speed_mps)
+                st = vehicle.state_at(t_odo)
+                v, d = odo.sample(t_odo, st.speed_mps, st.distance_m)
                 scsv.writerow([t_odo, f"{v:.5f}", f"{d:.5f}"])
                 t_odo += odo_period_ns
             clock.t_ns = t_frame

@@ -1,0 +1,137 @@
+"""Offline rendering of a drive into a minimal bundle with ground truth; the truth reader."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from drivers.sim.offline import main, render_bundle
+from drivers.sim.truth import FRAME_COLS, load_truth
+from rover.bundle import BundleReader, check_bundle
+from rover.config import load_config
+from rover.errors import BundleError, ConfigError
+
+OVER = {"camera": {"width": 256, "height": 192, "fps": 10.0},
+        "sim": {"road": {"length_m": 6.0, "width_m": 1.6, "resolution_mm": 2.0, "seed": 11},
+                "motor": {"odometry_scale_bias": 0.02, "odometry_noise_mps": 0.004}}}
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    out = tmp_path_factory.mktemp("offline") / "run"
+    return render_bundle(load_config(None, OVER), out, distance_m=1.5, speed_mps=0.5)
+
+
+def test_bundle_is_readable_by_the_bundle_reader(bundle):
+    rd = BundleReader(bundle)
+    frames = rd.frames()
+    assert 30 <= len(frames) <= 45                      # 1.5 m at 0.5 m/s after a 1 s ramp, 10 fps
+    assert [f.index for f in frames] == list(range(len(frames)))
+    assert set(np.diff([f.t_ns for f in frames])) == {100_000_000}
+    img = rd.read_image(frames[5])
+    assert img.shape == (192, 256, 3)
+    cam = rd.camera()
+    assert (cam.width, cam.height, cam.tilt_deg, cam.height_m) == (256, 192, 30.0, 0.6)
+    assert np.abs(cam.dist).sum() > 0                   # a real, distorted lens
+    problems = check_bundle(bundle)
+    assert problems == [f"{bundle / 'manifest.json'}: missing (run `rover bundle repair`)"]
+
+
+def test_odometry_carries_bias_and_noise_truth_does_not(bundle):
+    rd = BundleReader(bundle)
+    speed = rd.speed()
+    truth = load_truth(bundle / "sim")
+    dt = np.diff(speed["t_ns"]) / 1e9
+    assert np.allclose(dt, 0.05)                        # 20 Hz
+    last_t = truth.frames["t_ns"][-1]
+    odo_d = np.interp(last_t, speed["t_ns"], speed["distance_m"])
+    true_d = truth.frames["distance_m"][-1]
+    assert odo_d / true_d == pytest.approx(1.02, abs=0.006)
+    cruise = speed["speed_mps"][speed["t_ns"] > speed["t_ns"][0] + 1.5e9]
+    assert cruise.mean() == pytest.approx(0.51, abs=0.003) and 0.002 < cruise.std() < 0.007
+
+
+def test_truth_matches_the_frames(bundle):
+    rd = BundleReader(bundle)
+    truth = load_truth(bundle / "sim")
+    assert list(truth.frames["t_ns"]) == [f.t_ns for f in rd.frames()]
+    assert truth.frames["distance_m"][-1] <= 1.5 + 1e-6 <= truth.frames["distance_m"][-1] + 0.06
+    assert np.all(np.diff(truth.frames["x_m"]) >= 0)
+    meta = json.loads((bundle / "sim" / "road.json").read_text())
+    assert meta["resolution_mm"] == 2.0 and meta["camera"]["width"] == 256
+    lo, hi = truth.x_range_m
+    assert lo <= 0.0 and hi >= 1.5 + 0.9                # what the camera saw ahead at the end
+    tex, mask = truth.texture(0.0, 2.0)
+    assert tex.shape == (800, 1000, 3) and mask.shape == (800, 1000)
+    assert mask.any()
+    assert truth.cracks and truth.cracks[0]["parent"] == -1
+    x, y, h = truth.pose_at(int(truth.frames["t_ns"][10]))
+    assert x == pytest.approx(truth.frames["x_m"][10])
+
+
+def test_truth_texture_outside_the_recorded_stretch(bundle):
+    truth = load_truth(bundle / "sim")
+    with pytest.raises(BundleError, match="outside the recorded truth"):
+        truth.texture(10.0, 11.0)
+
+
+def test_cli_writes_a_bundle_and_prints_its_path(tmp_path, capsys):
+    cfg = tmp_path / "rover.yaml"
+    cfg.write_text("camera: {width: 160, height: 120}\nsim: {road: {length_m: 4.0, width_m: 1.0, resolution_mm: 3.0}}\n")
+    assert main(["--distance", "0.3", "--out", str(tmp_path / "b"), "--config", str(cfg)]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-1] == str(tmp_path / "b")
+    assert len(BundleReader(tmp_path / "b").frames()) > 5
+
+
+def test_cli_reports_bad_config_and_exits_1(tmp_path, capsys):
+    cfg = tmp_path / "rover.yaml"
+    cfg.write_text("sim: {road: {lenght_m: 4.0}}\n")
+    assert main(["--distance", "1", "--out", str(tmp_path / "b"), "--config", str(cfg)]) == 1
+    err = capsys.readouterr().err
+    assert "sim.road.lenght_m" in err and str(cfg) in err
+
+
+def test_refuses_a_non_empty_output_folder(tmp_path):
+    (tmp_path / "keep.txt").write_text("precious")
+    with pytest.raises(BundleError, match="not empty"):
+        render_bundle(load_config(None, OVER), tmp_path, 1.0)
+    assert (tmp_path / "keep.txt").read_text() == "precious"
+
+
+def test_refuses_a_drive_longer_than_the_road(tmp_path):
+    with pytest.raises(ConfigError, match="sim.road.length_m"):
+        render_bundle(load_config(None, OVER), tmp_path / "b", 10.0)
+    with pytest.raises(ConfigError, match="positive"):
+        render_bundle(load_config(None, OVER), tmp_path / "b", 0.0)
+
+
+def test_load_truth_bad_input(tmp_path, bundle):
+    with pytest.raises(BundleError, match="missing"):
+        load_truth(tmp_path)
+    d = tmp_path / "t"
+    d.mkdir()
+    (d / "road.json").write_text('{"format": "something else"}')
+    (d / "cracks.json").write_text('{"cracks": []}')
+    with pytest.raises(BundleError, match="not a simulator ground-truth"):
+        load_truth(d)
+    (d / "road.json").write_text((bundle / "sim" / "road.json").read_text())
+    (d / "frames.csv").write_text("seq,t_ns\n1,2\n")
+    with pytest.raises(BundleError, match="header must be"):
+        load_truth(d)
+    (d / "frames.csv").write_text(",".join(FRAME_COLS) + "\n1,2,x,0,0,0,0,0,0\n")
+    with pytest.raises(BundleError, match="bad row"):
+        load_truth(d)
+    (d / "road.json").write_text("{not json")
+    with pytest.raises(BundleError, match="unreadable"):
+        load_truth(d)
+
+
+def test_torn_last_truth_line_is_skipped(tmp_path, bundle):
+    d = tmp_path / "t"
+    d.mkdir()
+    for name in ("road.json", "cracks.json"):
+        (d / name).write_text((bundle / "sim" / name).read_text())
+    text = (bundle / "sim" / "frames.csv").read_text()
+    (d / "frames.csv").write_text(text + "99,123,0.5")
+    assert len(load_truth(d).frames) == len(text.splitlines()) - 1
