@@ -125,7 +125,7 @@ class Daemon:
         self.hw = self._open_devices(self.cfg, stack)
         self.motor_loop = stack.enter_context(MotorLoop(
             self.hw.motor, self.cfg.motor.heartbeat_hz, on_odometry=self._on_odometry,
-            main_loop_stale_s=self.cfg.camera.stall_timeout_s + 1.0))
+            main_loop_stale_s=max(5.0, 2 * self.cfg.camera.stall_timeout_s + 1.0)))
         self.notifier.ready(self.status_text())
         self.ready.set()
         log.info("ready: camera, motor link and operator input are up")
@@ -196,23 +196,18 @@ class Daemon:
             self._tell(f"error: cannot start, {free_mb:.0f} MB free in {out} (run.min_free_mb = "
                        f"{self.cfg.run.min_free_mb:g})")
             return
+        reset = getattr(self.hw.motor, "reset_odometry", None)
+        if callable(reset):
+            reset()         # distances in speed.csv then start near 0
+        start_odo = self.hw.motor.read_odometry()
         model = self.hw.camera.camera_model()
         writer = BundleWriter(out, self.cfg.vehicle.id, model, config_to_dict(self.cfg),
                               jpeg_quality=self.cfg.camera.jpeg_quality)
-        try:
-            worker = self._start_vision(writer, model)
-            reset = getattr(self.hw.motor, "reset_odometry", None)
-            if callable(reset):
-                reset()
-            start_odo = self.hw.motor.read_odometry()
-            self.run_obj = _Run(writer, self.hw.new_pose_estimator(), worker, start_odo.distance_m,
-                                start_odo.t_ns)
-            self._set_state(State.RUNNING, reason)
-            self.hw.motor.set_speed(self.cfg.run.speed_mps)
-        except BaseException:
-            if self.run_obj is None:
-                writer.close("failed to start")
-            raise
+        # from here on a failure is a fault of this run: _on_fault closes the bundle
+        self.run_obj = _Run(writer, self.hw.new_pose_estimator(), None, start_odo.distance_m, start_odo.t_ns)
+        self._set_state(State.RUNNING, reason)
+        self.run_obj.worker = self._start_vision(writer, model)
+        self.hw.motor.set_speed(self.cfg.run.speed_mps)
         self._tell(f"run started: {writer.path}")
 
     def _start_vision(self, writer: BundleWriter, model) -> VisionWorker | None:

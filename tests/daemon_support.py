@@ -14,12 +14,12 @@ from rover.notify import SdNotifier
 def fast_config(tmp_path: Path, **sections):
     """Sim everything, vision off, small frames, a quick vehicle: runs take seconds."""
     base = {
-        "camera": {"width": 160, "height": 120, "fps": 10.0, "stall_timeout_s": 1.0},
+        "camera": {"width": 160, "height": 120, "fps": 10.0, "stall_timeout_s": 2.0},
         "motor": {"failsafe_timeout_s": 0.3},
         "operator": {"button": {"backend": "mock", "hold_s": 0.6}, "console": {"backend": "sim"}},
         "run": {"speed_mps": 2.0, "distance_m": 0.0, "out_dir": str(tmp_path / "runs"), "min_free_mb": 1.0},
         "vision": {"enabled": False},
-        "sim": {"motor": {"accel_mps2": 8.0}, "road": {"length_m": 40.0}},
+        "sim": {"motor": {"accel_mps2": 8.0}, "road": {"length_m": 40.0, "resolution_mm": 2.0}},
     }
     for name, values in sections.items():
         base[name] = {**base.get(name, {}), **values}
