@@ -65,26 +65,48 @@ def grey(image_bgr: np.ndarray, smooth_sigma_px: float) -> np.ndarray:
     return cv2.GaussianBlur(phi, (0, 0), smooth_sigma_px) if smooth_sigma_px > 0 else phi
 
 
-def refine(image_bgr: np.ndarray, seed: np.ndarray, cfg: HfrConfig | None = None,
-           stages: Stages = "full") -> Refined:
-    cfg = cfg or HfrConfig()
+@dataclass
+class Analysis:
+    """Everything about one image and its seeds that does not depend on k1 and k2."""
+    c0: np.ndarray
+    landscape: np.ndarray
+    roi: np.ndarray
+    membership: object
+
+
+def analyse(image_bgr: np.ndarray, seed: np.ndarray, cfg: HfrConfig) -> Analysis | None:
+    """Stages 1-3a (seeds, windows, membership); None when there is no seed at all."""
     phi = grey(image_bgr, cfg.smooth_sigma_px)
     seed = np.asarray(seed)
     if seed.shape[:2] != phi.shape:
         raise VisionError(f"seed mask shape {seed.shape[:2]} differs from image shape {phi.shape}")
     c0 = seed.astype(bool) if seed.dtype == bool else seed > 0
-    empty = np.zeros_like(c0)
     if not c0.any():
-        return Refined(empty, c0, empty, empty, cfg.morphology.k2)
+        return None
     geo = geometry(phi, cfg.membership)
     landscape = directional_gradient(geo.gx, geo.gy, geo.theta)
     stats = local_statistics(phi, c0, landscape, cfg.windows)
-    mem = membership(phi, stats, geo, cfg.membership)
+    return Analysis(c0, landscape, stats.roi, membership(phi, stats, geo, cfg.membership))
+
+
+def condition(a: Analysis, cfg: HfrConfig, stages: Stages = "full") -> Refined:
+    """Stages 3b-4 (dilate, erode with the entropy feedback, watershed) for cfg's k1, k2."""
     if stages == "erosion":
-        c2, k2 = erode_phase(c0, mem, cfg.morphology)
-        return Refined(c2, c0, c0, c2, k2)
-    c1 = dilate_phase(c0, mem, stats.roi, cfg.morphology)
+        c2, k2 = erode_phase(a.c0, a.membership, cfg.morphology)
+        return Refined(c2, a.c0, a.c0, c2, k2)
+    c1 = dilate_phase(a.c0, a.membership, a.roi, cfg.morphology)
     if stages == "dilation":
-        return Refined(c1, c0, c1, c1, cfg.morphology.k2)
-    c2, k2 = erode_phase(c1, mem, cfg.morphology)
-    return Refined(flood(c2, c1, landscape, cfg.watershed), c0, c1, c2, k2)
+        return Refined(c1, a.c0, c1, c1, cfg.morphology.k2)
+    c2, k2 = erode_phase(c1, a.membership, cfg.morphology)
+    return Refined(flood(c2, c1, a.landscape, cfg.watershed), a.c0, c1, c2, k2)
+
+
+def refine(image_bgr: np.ndarray, seed: np.ndarray, cfg: HfrConfig | None = None,
+           stages: Stages = "full") -> Refined:
+    cfg = cfg or HfrConfig()
+    a = analyse(image_bgr, seed, cfg)
+    if a is None:
+        c0 = np.asarray(seed)[..., 0] if np.asarray(seed).ndim == 3 else np.asarray(seed)
+        empty = np.zeros(c0.shape, bool)
+        return Refined(empty, empty, empty, empty, cfg.morphology.k2)
+    return condition(a, cfg, stages)

@@ -1,0 +1,64 @@
+"""tools/calibrate_hfr: grid search on the training split only, result loadable and used."""
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from rover.errors import ConfigError
+from tools import calibrate_hfr as C
+from vision.hfr.refine import load_hfr_config
+
+from hfr_synth import scene
+
+
+def _dataset(root, n_train=2):
+    (root / "images").mkdir(parents=True)
+    (root / "masks").mkdir()
+    names = []
+    for i in range(n_train):
+        img, truth = scene(seed=i)
+        cv2.imwrite(str(root / "images" / f"t{i}.png"), img)
+        cv2.imwrite(str(root / "masks" / f"t{i}.png"), truth.astype(np.uint8) * 255)
+        names.append(f"t{i}.png")
+    # a held-back image that must never be read: it is not even a PNG
+    (root / "images" / "v0.png").write_bytes(b"not an image")
+    (root / "split.json").write_text(json.dumps({"train": names, "val": ["v0.png"]}))
+    return root
+
+
+def test_calibration_writes_a_loadable_config_from_training_images_only(tmp_path):
+    data = _dataset(tmp_path / "d")
+    out = tmp_path / "cal.yaml"
+    rc = C.main(["--data", str(data), "--split", str(data / "split.json"), "--seeds", "coarse-truth",
+                 "--k1", "0.3,0.5", "--k2", "0.45,0.7", "--out", str(out)])
+    assert rc == 0
+    text = out.read_text()
+    assert "training_images: 2" in text and "seeds: coarse-truth" in text
+    cfg = load_hfr_config(out)
+    assert (cfg.morphology.k1, cfg.morphology.k2) in {(0.3, 0.45), (0.3, 0.7), (0.5, 0.7)}
+    assert "train_f1:" in text
+
+
+def test_calibration_grid_prefers_the_better_thresholds(tmp_path):
+    data = _dataset(tmp_path / "d", n_train=1)
+    base = load_hfr_config(None)
+    best, scores = C.calibrate(data, ["t0"], "coarse-truth", base, [0.05, 0.4], [0.5], log=lambda m: None)
+    assert 0 < scores["f1"] <= 1 and scores["f1_tol2"] >= scores["f1"]
+    with pytest.raises(ConfigError, match="empty"):
+        C.calibrate(data, ["t0"], "coarse-truth", base, [0.9], [0.5], log=lambda m: None)
+
+
+def test_calibration_bad_input(tmp_path, capsys):
+    assert C.main(["--split", str(tmp_path / "none.json"), "--seeds", "coarse-truth"]) == 1
+    assert "missing split file" in capsys.readouterr().err
+    (tmp_path / "s.json").write_text(json.dumps({"val": ["a"]}))
+    assert C.main(["--split", str(tmp_path / "s.json"), "--seeds", "coarse-truth"]) == 1
+    assert "no 'train' list" in capsys.readouterr().err
+    (tmp_path / "s.json").write_text(json.dumps({"train": ["zz"]}))
+    assert C.main(["--split", str(tmp_path / "s.json"), "--data", str(tmp_path), "--seeds", "coarse-truth"]) == 1
+    assert "no image named zz" in capsys.readouterr().err
+    data = _dataset(tmp_path / "d")
+    assert C.main(["--data", str(data), "--split", str(data / "split.json"), "--seeds", "coarse-truth",
+                   "--k1", "x"]) == 1
+    assert "bad number list" in capsys.readouterr().err

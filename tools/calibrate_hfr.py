@@ -1,0 +1,158 @@
+"""Calibrate the HFR thresholds k1 (dilation) and k2 (erosion) on the TRAINING split only.
+
+    python -m tools.calibrate_hfr --data ../shared/data/cfd --split models/split.json \\
+        --seeds yolo --out vision/hfr/calibrated.yaml
+
+A grid search over (k1, k2), k2 > k1, with the entropy feedback active exactly as at run
+time (it may raise k2 on a chaotic image). The objective is the mean of exact F1 and
+2-pixel F1 of the full pipeline, over the training images pooled. Everything that does
+not depend on k1, k2 (windows, membership) is computed once per image. The held-back
+validation images named in the split are never read.
+
+``--seeds coarse-truth`` (a coarse detector simulated from the training labels: dilated,
+pieces cut out, dark texture blobs added) exists for when no model has been trained yet;
+the shipped file says which seeds it was calibrated with.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as dt
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+
+from rover.configschema import to_dict
+from rover.errors import ConfigError, RoverError
+from vision import metrics as M
+from vision.hfr.refine import CALIBRATED, HfrConfig, analyse, condition, load_hfr_config
+
+
+def training_stems(split_path: Path) -> list[str]:
+    try:
+        split = json.loads(Path(split_path).read_text())
+    except FileNotFoundError as e:
+        raise ConfigError(f"{split_path}: missing split file (calibration must know the held-back images)") from e
+    except (OSError, json.JSONDecodeError) as e:
+        raise ConfigError(f"{split_path}: unreadable split file: {e}") from e
+    train = split.get("train") if isinstance(split, dict) else None
+    if not isinstance(train, list) or not train:
+        raise ConfigError(f"{split_path}: no 'train' list of images")
+    return [Path(str(n)).stem for n in train]
+
+
+def read_pair(data: Path, stem: str) -> tuple[np.ndarray, np.ndarray]:
+    imgs = [p for p in (data / "images").glob(stem + ".*")]
+    if not imgs:
+        raise ConfigError(f"{data / 'images'}: no image named {stem}")
+    img = cv2.imread(str(imgs[0]), cv2.IMREAD_COLOR)
+    mask = cv2.imread(str(data / "masks" / f"{stem}.png"), cv2.IMREAD_GRAYSCALE)
+    if img is None or mask is None:
+        raise ConfigError(f"{data}: unreadable image or mask for {stem}")
+    return img, mask > 127
+
+
+def coarse_truth_seed(img: np.ndarray, truth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A stand-in for a coarse detector: fat, with omissions and noise blobs."""
+    seed = cv2.dilate(truth.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    seed = cv2.GaussianBlur(seed.astype(np.float32), (0, 0), 2) > 0.4
+    ys, xs = np.nonzero(truth)
+    for _ in range(3):
+        if ys.size:
+            i = rng.integers(ys.size)
+            seed[max(ys[i] - 15, 0):ys[i] + 15, max(xs[i] - 15, 0):xs[i] + 15] = False
+    g = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    dark = g.astype(np.int16) < cv2.medianBlur(g, 21).astype(np.int16) - 12
+    h, w = g.shape
+    for _ in range(3):
+        y, x = int(rng.integers(8, max(h - 8, 9))), int(rng.integers(12, max(w - 12, 13)))
+        seed[y - 8:y + 8, x - 12:x + 12] |= cv2.dilate(dark[y - 8:y + 8, x - 12:x + 12].astype(np.uint8),
+                                                       np.ones((3, 3), np.uint8)) > 0
+    return seed
+
+
+def seed_function(kind: str):
+    if kind == "coarse-truth":
+        rng = np.random.default_rng(0)
+        return lambda img, truth: coarse_truth_seed(img, truth, rng)
+    from vision.refine_variants import base_detector
+    det = base_detector(kind)
+    return lambda img, truth: np.asarray(det(img)) > 0
+
+
+def calibrate(data: Path, stems: list[str], seeds: str, base: HfrConfig,
+              k1_grid: list[float], k2_grid: list[float], log=print) -> tuple[HfrConfig, dict]:
+    make_seed = seed_function(seeds)
+    prepared = []
+    for stem in stems:
+        img, truth = read_pair(data, stem)
+        prepared.append((analyse(img, make_seed(img, truth), base), truth))
+    results = []
+    for k1 in k1_grid:
+        for k2 in k2_grid:
+            if k2 <= k1:
+                continue
+            cfg = dataclasses.replace(base, morphology=dataclasses.replace(base.morphology, k1=k1, k2=k2))
+            exact, tol = M.PixelCounts(), M.PixelCounts()
+            for a, truth in prepared:
+                pred = condition(a, cfg).mask if a is not None else np.zeros_like(truth)
+                exact += M.pixel_counts(pred, truth)
+                tol += M.pixel_counts(pred, truth, 2)
+            score = (exact.f1 + tol.f1) / 2
+            results.append((score, k1, k2, exact.f1, exact.iou, tol.f1))
+            log(f"k1 {k1:.2f} k2 {k2:.2f}: F1 {exact.f1:.3f} IoU {exact.iou:.3f} F1@2px {tol.f1:.3f}")
+    if not results:
+        raise ConfigError("empty (k1, k2) grid: every k2 must exceed some k1")
+    score, k1, k2, f1, iou, f1t = max(results)
+    best = dataclasses.replace(base, morphology=dataclasses.replace(base.morphology, k1=k1, k2=k2))
+    return best, {"objective": round(score, 4), "f1": round(f1, 4), "iou": round(iou, 4), "f1_tol2": round(f1t, 4)}
+
+
+def write_calibrated(path: Path, cfg: HfrConfig, info: dict) -> None:
+    head = "\n".join(f"# {k}: {v}" for k, v in info.items())
+    body = yaml.safe_dump(to_dict(cfg), sort_keys=False)
+    Path(path).write_text(f"# HFR parameters calibrated by tools/calibrate_hfr.py on the training split only.\n"
+                          f"{head}\n{body}")
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",")]
+    except ValueError as e:
+        raise ConfigError(f"bad number list {text!r}") from e
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="calibrate_hfr", description=__doc__.split("\n")[0])
+    ap.add_argument("--data", type=Path, default=Path("../shared/data/cfd"), help="images/ and masks/")
+    ap.add_argument("--split", type=Path, default=Path("models/split.json"), help="JSON with a 'train' list")
+    ap.add_argument("--seeds", default="yolo", choices=("yolo", "classical", "coarse-truth"))
+    ap.add_argument("--k1", default="0.2,0.3,0.4,0.5,0.6")
+    ap.add_argument("--k2", default="0.45,0.55,0.65,0.75,0.85")
+    ap.add_argument("--base", type=Path, default=None, help="other parameters (default: the shipped file)")
+    ap.add_argument("--out", type=Path, default=CALIBRATED)
+    a = ap.parse_args(argv)
+    try:
+        stems = training_stems(a.split)
+        base = load_hfr_config(a.base)
+        t0 = time.perf_counter()
+        best, scores = calibrate(a.data, stems, a.seeds, base, _floats(a.k1), _floats(a.k2))
+        info = {"date": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"), "data": str(a.data),
+                "split": str(a.split), "training_images": len(stems), "seeds": a.seeds,
+                "grid_k1": a.k1, "grid_k2": a.k2, "objective": "mean of exact F1 and 2-px F1, pooled",
+                **{f"train_{k}": v for k, v in scores.items()}, "seconds": round(time.perf_counter() - t0, 1)}
+        write_calibrated(a.out, best, info)
+    except (RoverError, KeyError) as e:
+        print(f"calibrate_hfr: error: {e}", file=sys.stderr)
+        return 1
+    print(f"calibrate_hfr: k1 {best.morphology.k1} k2 {best.morphology.k2} {scores} -> {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
