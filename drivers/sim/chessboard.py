@@ -15,14 +15,23 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from rover.errors import ConfigError
 from vision.camera_model import CameraModel, camera_axes_in_vehicle
 
 BOARD_PX_PER_MM = 4.0
 BACKGROUND_DN = 96
 
 
+def _check_board(board: tuple[int, int], square_mm: float) -> None:
+    if len(board) != 2 or min(board) < 2:
+        raise ConfigError(f"chessboard {board}: needs at least 2 x 2 inner corners")
+    if not 1.0 <= square_mm <= 500.0:
+        raise ConfigError(f"chessboard square of {square_mm} mm: outside 1..500 mm")
+
+
 def _board_image(board: tuple[int, int], square_mm: float) -> tuple[np.ndarray, float]:
     """Board picture with a white margin of one square; returns (image, margin_mm)."""
+    _check_board(board, square_mm)
     cols, rows = board[0] + 1, board[1] + 1            # squares = inner corners + 1
     margin = square_mm
     s = BOARD_PX_PER_MM
@@ -95,6 +104,8 @@ def chessboard_views(model: CameraModel, board: tuple[int, int] = (9, 6), square
                      n_views: int = 12, seed: int = 0, noise_dn: float = 1.5,
                      supersample: int = 2) -> list[BoardView]:
     """Like ``render_chessboard_views`` with the true corner pixels and poses."""
+    if n_views < 1:
+        raise ConfigError(f"n_views {n_views}: need at least one view")
     rng = np.random.default_rng([seed, 6061])
     board_img, margin = _board_image(board, square_mm)
     n = _normalised_rays(model, supersample)
@@ -107,7 +118,7 @@ def chessboard_views(model: CameraModel, board: tuple[int, int] = (9, 6), square
     while len(views) < n_views:
         tries += 1
         if tries > 200 * n_views:
-            raise ValueError(f"cannot place a {board} board of {square_mm} mm squares in this camera's view")
+            raise ConfigError(f"cannot place a {board} board of {square_mm} mm squares in this camera's view")
         # board fills 35-70 % of the image width; tilted up to ~40 degrees, spread over the frame
         dist = bw * f / (model.width * rng.uniform(0.35, 0.7))
         R = _rot(rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), rng.uniform(-0.5, 0.5))
@@ -141,6 +152,7 @@ def render_ground_target(model: CameraModel, board: tuple[int, int] = (9, 6), sq
     The board's own x axis points along ``yaw_deg`` from the vehicle's forward axis; corners
     are listed row by row from the board's first corner.
     """
+    _check_board(board, square_mm)
     rng = np.random.default_rng([seed, 7071])
     if centre_xy_m is None:
         centre_xy_m = (float(model.pixel_to_ground(np.array([[model.width / 2, model.height / 2]]))[0, 0]), 0.0)
