@@ -52,7 +52,7 @@ class NullNotifier:
 
     watchdog_s: float | None = None
 
-    def send(self, **fields: str) -> None:
+    def send(self, strict: bool = False, **fields: str) -> None:
         pass
 
     def ready(self, status: str = "") -> None:
@@ -92,25 +92,32 @@ class SdNotifier(NullNotifier):
         self._last_status = None
         self._last_status_t = -1e9
 
-    def send(self, **fields: str) -> None:
+    def send(self, strict: bool = False, **fields: str) -> None:
+        """One datagram. A full queue drops it; other failures raise HardwareError when
+        ``strict`` (READY=1: start-up must reach the manager) and are logged and counted
+        otherwise (a lost STATUS must not stop a run; a lost WATCHDOG gets us restarted)."""
         # newline-separated KEY=VALUE; a newline inside STATUS would start a bogus key
         msg = "\n".join(f"{k}={str(v).replace(chr(10), ' ')}" for k, v in fields.items())
         with self._lock:
             try:
                 self._sock.sendto(msg.encode(), self.address)
+                return
             except BlockingIOError:
-                self.dropped += 1
-                if self.dropped in (1, 10, 100) or self.dropped % 1000 == 0:
-                    log.warning("NOTIFY_SOCKET is full: %d notification(s) dropped", self.dropped)
+                why = "the manager's queue is full"
             except OSError as e:
-                raise HardwareError(f"sd_notify to NOTIFY_SOCKET failed: {e}") from e
+                if strict:
+                    raise HardwareError(f"sd_notify to NOTIFY_SOCKET failed: {e}") from e
+                why = str(e)
+            self.dropped += 1
+            if self.dropped in (1, 10, 100) or self.dropped % 1000 == 0:
+                log.warning("NOTIFY_SOCKET: %d notification(s) dropped (%s)", self.dropped, why)
 
     def ready(self, status: str = "") -> None:
         fields = {"READY": "1"}
         if status:
             fields["STATUS"] = status
             self._last_status = status
-        self.send(**fields)
+        self.send(strict=True, **fields)
 
     def status(self, text: str, force: bool = False, min_interval_s: float = 1.0) -> None:
         """STATUS=text when it changed, at most every ``min_interval_s`` unless ``force``."""

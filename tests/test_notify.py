@@ -79,11 +79,14 @@ def test_bad_socket_address_is_refused():
         notifier_from_env({"NOTIFY_SOCKET": "relative/path"})
 
 
-def test_send_to_a_missing_socket_is_a_hardware_error(tmp_path):
+def test_missing_socket_fails_ready_loudly_but_later_messages_are_counted(tmp_path):
     from rover.errors import HardwareError
     with SdNotifier(str(tmp_path / "nobody.sock")) as n:
         with pytest.raises(HardwareError, match="sd_notify"):
             n.ready()
+        n.watchdog()
+        n.status("state=RUNNING", force=True)
+        assert n.dropped == 2
 
 
 def test_status_is_rate_limited_unless_forced_and_a_full_queue_never_blocks(tmp_path):
