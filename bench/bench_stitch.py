@@ -79,7 +79,7 @@ def measure_ours(bundle: Path, localise: bool) -> dict:
     t_of = {}
     with Stitcher(cfg, cam, out) as st:
         gx, gy = np.meshgrid(np.linspace(10, st.rect.width - 11, 10), np.linspace(10, st.rect.height - 11, 10))
-        grid = np.stack([gx.ravel(), gy.ravel()], 1)
+        grid = np.stack([gx.ravel(), gy.ravel()], 1).round()    # integer px: the truth looks up the remap table
         for k, rec in enumerate(frames):
             img = rd.read_image(rec)
             t0 = time.perf_counter()
@@ -222,6 +222,9 @@ def main() -> None:
         b = bundle_for(args.work, d)
         results[f"ours_{d:g}m"] = run_child(["--what", "ours", "--bundle", str(b)] + (["--localise"] if d >= 30 else []))
         print(json.dumps({f"ours_{d:g}m": results[f"ours_{d:g}m"]}), flush=True)
+    if args.peer_m <= 0:
+        (args.work / "results_ours.json").write_text(json.dumps(results, indent=1))
+        return
     b = bundle_for(args.work, max(args.distances))
     for mode in ("raw", "rectified"):
         results[f"cv2_{mode}"] = run_child(["--what", mode, "--bundle", str(b), "--peer-m", str(args.peer_m)])
