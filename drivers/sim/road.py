@@ -129,7 +129,7 @@ def _dihedral(a: np.ndarray, k: int) -> np.ndarray:
 class VirtualRoad:
     """Deterministic, lazily generated road texture with crack ground truth."""
 
-    CACHE_SECTIONS = 8
+    CACHE_SECTIONS = 5
 
     def __init__(self, cfg: SimRoadConfig | None = None):
         self.cfg = cfg or SimRoadConfig()
@@ -252,15 +252,15 @@ class VirtualRoad:
                 acc[va:vb, ua:ub] += img[ts] * w[..., None]
                 macc[va:vb, ua:ub] += mask[ts] * w
                 wsum[va:vb, ua:ub] += w
-        tex = acc / wsum[..., None]
-        photo_mask = macc / wsum >= 0.5
+        np.reciprocal(wsum, out=wsum)
+        photo_mask = macc * wsum >= 0.5
         x0 = X_START_M + c_lo * self.r_m
         cover, dark, centre = paint_cracks(self.cracks, x0, self.width_m / 2, self.cfg.resolution_mm, (rows, n))
         # soft crack edges: a halo of the blurred darkening around the sharp core
         soft = np.maximum(dark, cv2.GaussianBlur(dark, (0, 0), 1.2) * 0.6)
-        tex *= (1.0 - soft)[..., None]
+        light = cv2.cvtColor(wsum * (1.0 - soft), cv2.COLOR_GRAY2BGR)      # 1/weights x crack shading
+        bgr = cv2.multiply(acc, light, dtype=cv2.CV_8U)                     # rounds and saturates
         mask = photo_mask | (cover >= 0.5) | centre
-        bgr = np.clip(tex + 0.5, 0, 255).astype(np.uint8)
         for (mx, my, rad, col) in self._markers:
             uv = self.ground_to_texture_px(np.array([[mx, my]]))[0] - (c_lo, 0)
             if -rad / self.r_m - 2 < uv[0] < n + rad / self.r_m + 2:
