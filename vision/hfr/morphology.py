@@ -27,7 +27,7 @@ class MorphologyParams:
     k2: float = opt(0.55, min=0.0, max=1.0, help="erosion threshold on p_b(lambda2); must exceed k1")
     grow_steps: int = opt(4, min=0, max=64, help="rings the dilation may add")
     min_area_px: int = opt(10, min=0, max=100000, help="components of C2 smaller than this are crumbs")
-    max_entropy_bits: float = opt(3.0, min=0.0, max=20.0, help="component-area entropy that counts as chaotic, bits")
+    max_entropy_bits: float = opt(5.0, min=0.0, max=20.0, help="component-area entropy that counts as chaotic, bits")
     k2_step: float = opt(0.05, min=0.001, max=0.5, help="how much the feedback raises k2 per round")
     k2_max: float = opt(0.9, min=0.0, max=1.0, help="the feedback never raises k2 beyond this")
 
