@@ -1,0 +1,157 @@
+"""Train the crack YOLOv8-seg model from image+mask folders and ship it as ONNX.
+
+Needs the optional ``train`` extra (Ultralytics, torch); nothing on the rover imports this.
+
+    python -m tools.train_detector --data ../shared/data/cfd --epochs 80 --imgsz 480 \
+        --work work-tmp/train --out models/crack-yolov8n-seg.onnx
+
+Steps: a fixed seeded split (recorded in ``models/split.json``), conversion of the semantic
+masks to YOLO polygons (tools.crack_labels), training from the architecture definition (no
+pretrained weights exist offline), ONNX export, and a model-card entry.
+Loss options of the method (tools.yolo_losses): ``--width-dice ALPHA`` and ``--orient-proto W``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import random
+import shutil
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from tools.crack_labels import LabelOptions, mask_to_polygons, read_mask, yolo_label_lines
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+
+
+def make_split(images_dir: Path, val_count: int, seed: int) -> dict:
+    """A fixed, seeded train/val split of the image stems."""
+    stems = sorted(p.stem for p in images_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if len(stems) <= val_count:
+        raise SystemExit(f"{images_dir}: {len(stems)} images, cannot hold back {val_count}")
+    rng = random.Random(seed)
+    val = sorted(rng.sample(stems, val_count))
+    train = [s for s in stems if s not in set(val)]
+    return {"seed": seed, "source": str(images_dir.parent), "train": train, "val": val}
+
+
+def _image_path(images_dir: Path, stem: str) -> Path:
+    for suf in IMAGE_SUFFIXES:
+        p = images_dir / f"{stem}{suf}"
+        if p.exists():
+            return p
+    raise SystemExit(f"no image for stem {stem} in {images_dir}")
+
+
+def build_yolo_dataset(data_dir: Path, split: dict, work_dir: Path, opts: LabelOptions) -> Path:
+    """Write images/labels in the Ultralytics layout; returns the dataset yaml."""
+    root = work_dir / "dataset"
+    if root.exists():
+        shutil.rmtree(root)
+    n_instances = 0
+    for part in ("train", "val"):
+        (root / "images" / part).mkdir(parents=True)
+        (root / "labels" / part).mkdir(parents=True)
+        for stem in split[part]:
+            img_path = _image_path(data_dir / "images", stem)
+            mask = read_mask(data_dir / "masks" / f"{stem}.png")
+            h, w = mask.shape
+            lines = yolo_label_lines(mask_to_polygons(mask, opts), w, h)
+            n_instances += len(lines)
+            shutil.copy(img_path, root / "images" / part / img_path.name)
+            (root / "labels" / part / f"{stem}.txt").write_text("\n".join(lines) + ("\n" if lines else ""))
+    yaml_path = root / "data.yaml"
+    yaml_path.write_text(f"path: {root.resolve()}\ntrain: images/train\nval: images/val\nnames:\n  0: crack\n")
+    print(f"dataset: {len(split['train'])} train / {len(split['val'])} val images, {n_instances} instances")
+    return yaml_path
+
+
+def train(args: argparse.Namespace) -> dict:
+    os.environ.setdefault("YOLO_OFFLINE", "1")
+    os.environ.setdefault("YOLO_VERBOSE", "True")
+    import torch
+    from tools.yolo_losses import CrackSegTrainer, LossOptions
+
+    torch.set_num_threads(args.threads)
+    split = make_split(Path(args.data) / "images", args.val_count, args.seed)
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    data_yaml = build_yolo_dataset(Path(args.data), split, work,
+                                   LabelOptions(dilate_px=args.dilate_px, max_length_px=args.max_length_px))
+    loss_opts = LossOptions(width_dice_alpha=args.width_dice, width_dice_weight=args.width_dice_weight,
+                            orient_proto_weight=args.orient_proto, blur_p=args.blur_p)
+    CrackSegTrainer.loss_options = loss_opts
+    overrides = dict(
+        model=args.arch, data=str(data_yaml), task="segment", epochs=args.epochs, imgsz=args.imgsz,
+        batch=args.batch, workers=args.workers, device="cpu", pretrained=False, amp=False, plots=False,
+        val=False, project=str(work.resolve()), name=args.name, exist_ok=True, seed=args.seed,
+        deterministic=False, mask_ratio=4, overlap_mask=True, close_mosaic=args.close_mosaic, time=args.hours or None,
+        # strong augmentation: any orientation, flips, brightness/contrast, scale and crops (mosaic)
+        fliplr=0.5, flipud=0.5, degrees=180.0, translate=0.1, scale=0.5, shear=2.0,
+        hsv_h=0.0, hsv_s=0.3, hsv_v=0.5, mosaic=1.0, mixup=0.0, copy_paste=0.0,
+        optimizer="AdamW", lr0=args.lr0, cos_lr=True, warmup_epochs=1,
+        patience=0, verbose=True,
+    )
+    t0 = time.time()
+    trainer = CrackSegTrainer(overrides=overrides)
+    trainer.train()
+    train_s = time.time() - t0
+    best = Path(trainer.last)
+    from ultralytics import YOLO
+    onnx_path = Path(YOLO(str(best)).export(format="onnx", imgsz=args.imgsz, opset=17, simplify=True,
+                                             dynamic=False))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copy(onnx_path, out)
+    record = {
+        "model": str(out), "arch": args.arch, "imgsz": args.imgsz, "epochs": int(trainer.epochs), "hours_budget": args.hours,
+        "batch": args.batch, "train_seconds": round(train_s, 1), "loss": loss_opts.__dict__,
+        "dilate_px": args.dilate_px, "hardware": f"{platform.processor() or platform.machine()}, "
+        f"{args.threads} torch threads, CPU only", "torch": torch.__version__,
+        "bytes": out.stat().st_size,
+    }
+    print(json.dumps(record))
+    return {"split": split, "record": record}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", default="../shared/data/cfd", help="folder with images/ and masks/")
+    ap.add_argument("--val-count", type=int, default=16, help="images held back for validation")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--arch", default="yolov8n-seg.yaml", help="architecture definition (never weights)")
+    ap.add_argument("--epochs", type=int, default=80)
+    ap.add_argument("--hours", type=float, default=0.0, help="train for this wall time instead (Ultralytics `time`)")
+    ap.add_argument("--close-mosaic", type=int, default=2, help="last epochs without mosaic")
+    ap.add_argument("--imgsz", type=int, default=480)
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--lr0", type=float, default=0.002)
+    ap.add_argument("--dilate-px", type=int, default=2)
+    ap.add_argument("--max-length-px", type=float, default=160.0)
+    ap.add_argument("--width-dice", type=float, default=0.0, help="alpha of the width-weighted Dice (0 = off)")
+    ap.add_argument("--width-dice-weight", type=float, default=1.0)
+    ap.add_argument("--orient-proto", type=float, default=0.0, help="weight of the orientation-filtered prototype loss")
+    ap.add_argument("--blur-p", type=float, default=0.3, help="probability of blur/noise augmentation")
+    ap.add_argument("--work", default="work-tmp/train")
+    ap.add_argument("--name", default="crack")
+    ap.add_argument("--out", default="models/crack-yolov8n-seg.onnx")
+    ap.add_argument("--split-out", default="models/split.json")
+    ap.add_argument("--record-out", default=None, help="append the training record (JSON line) here")
+    args = ap.parse_args(argv)
+    result = train(args)
+    Path(args.split_out).write_text(json.dumps(result["split"], indent=1) + "\n")
+    if args.record_out:
+        with open(args.record_out, "a") as f:
+            f.write(json.dumps(result["record"]) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,175 @@
+"""The method's crack losses as options of Ultralytics' YOLOv8 segmentation training.
+
+Imported only by tools.train_detector (needs the ``train`` extra: torch, Ultralytics).
+
+* Width-weighted Dice: per instance, Dice between sigmoid(coeff @ protos) and the target inside
+  the instance box, each pixel weighted ``1 + exp(-alpha * d)`` with ``d`` the distance (mask
+  pixels) to the target's centreline. Thin cracks are a few pixels of a box: plain BCE averaged
+  over the box is dominated by background, the Dice term is not, and the weight puts the
+  emphasis on the centreline, which is what a width/length measurement needs.
+* Orientation-filtered prototype loss (our reading of the method): the assembled instance mask
+  and its target are filtered with a bank of oriented line kernels; the L1 difference of the
+  responses inside the box is penalised. It rewards masks whose local line orientation and
+  continuity match the crack, and costs little where both are empty.
+* Blur/noise augmentation added to Ultralytics' pipeline (motion blur of a moving rover, defocus,
+  sensor noise); it survives ``close_mosaic``, which rebuilds the transforms.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from ultralytics.models.yolo.segment import SegmentationTrainer
+from ultralytics.nn.tasks import SegmentationModel
+from ultralytics.utils.loss import v8SegmentationLoss
+from ultralytics.utils.ops import crop_mask
+
+
+@dataclass
+class LossOptions:
+    width_dice_alpha: float = 0.0      # 0 = width-weighted Dice off
+    width_dice_weight: float = 1.0
+    orient_proto_weight: float = 0.0   # 0 = orientation-filtered prototype loss off
+    orient_kernels: int = 8
+    blur_p: float = 0.3
+
+
+def centreline_distance(mask: np.ndarray) -> np.ndarray:
+    """Distance (px) of every pixel to the morphological skeleton of a 0/1 uint8 mask."""
+    skel = np.zeros_like(mask)
+    img = mask.copy()
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    for _ in range(64):  # thin masks: a few iterations suffice; bounded for safety
+        if not img.any():
+            break
+        eroded = cv2.erode(img, cross)
+        skel |= img & ~cv2.dilate(eroded, cross) & 1
+        img = eroded
+    if not skel.any():
+        return np.full(mask.shape, 1e3, np.float32)
+    return cv2.distanceTransform((1 - skel).astype(np.uint8), cv2.DIST_L2, 3)
+
+
+def width_weights(gt_mask: torch.Tensor, alpha: float) -> torch.Tensor:
+    """(n, H, W) weights 1 + exp(-alpha * distance to the centreline of each target."""
+    maps = [centreline_distance((m > 0.5).to(torch.uint8).cpu().numpy()) for m in gt_mask]
+    dist = torch.from_numpy(np.stack(maps)).to(gt_mask.device)
+    return 1.0 + torch.exp(-alpha * dist)
+
+
+def oriented_line_kernels(count: int, size: int = 9, sigma_across: float = 1.0) -> torch.Tensor:
+    """(count, 1, size, size) zero-mean elongated line detectors at evenly spaced angles."""
+    r = (size - 1) / 2
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    kernels = []
+    for k in range(count):
+        th = np.pi * k / count
+        across = -xx * np.sin(th) + yy * np.cos(th)
+        along = xx * np.cos(th) + yy * np.sin(th)
+        g = np.exp(-0.5 * (across / sigma_across) ** 2) * np.exp(-0.5 * (along / (r / 1.5)) ** 2)
+        g = g - g.mean()
+        kernels.append(g / np.abs(g).sum())
+    return torch.tensor(np.stack(kernels)[:, None], dtype=torch.float32)
+
+
+def box_indicator(shape: tuple[int, int, int], xyxy: torch.Tensor) -> torch.Tensor:
+    """(n, H, W) 1 inside each box, 0 outside (crop_mask works in place, which autograd refuses here)."""
+    return crop_mask(torch.ones(shape, device=xyxy.device), xyxy)
+
+
+class CrackSegLoss(v8SegmentationLoss):
+    """Ultralytics' segmentation loss plus the method's optional mask terms."""
+
+    def __init__(self, model: torch.nn.Module, options: LossOptions):
+        super().__init__(model)
+        self.options = options
+        self.kernels = oriented_line_kernels(options.orient_kernels).to(self.device)
+
+    def single_mask_loss(self, gt_mask: torch.Tensor, pred: torch.Tensor, proto: torch.Tensor,
+                         xyxy: torch.Tensor, area: torch.Tensor) -> torch.Tensor:
+        logits = torch.einsum("in,nhw->ihw", pred, proto)
+        bce = F.binary_cross_entropy_with_logits(logits, gt_mask, reduction="none")
+        loss = (crop_mask(bce, xyxy).mean(dim=(1, 2)) / area).sum()
+        o = self.options
+        if o.width_dice_alpha <= 0 and o.orient_proto_weight <= 0:
+            return loss
+        inside = box_indicator(tuple(gt_mask.shape), xyxy)
+        prob = torch.sigmoid(logits) * inside
+        gt_in = gt_mask * inside
+        if o.width_dice_alpha > 0:
+            w = width_weights(gt_mask, o.width_dice_alpha) * inside
+            inter = (w * prob * gt_in).sum(dim=(1, 2))
+            denom = (w * prob).sum(dim=(1, 2)) + (w * gt_in).sum(dim=(1, 2))
+            loss = loss + o.width_dice_weight * (1.0 - (2.0 * inter + 1.0) / (denom + 1.0)).sum()
+        if o.orient_proto_weight > 0:
+            resp_p = F.conv2d(prob[:, None], self.kernels, padding=self.kernels.shape[-1] // 2)
+            resp_g = F.conv2d(gt_in[:, None], self.kernels, padding=self.kernels.shape[-1] // 2)
+            diff = ((resp_p - resp_g).abs() * inside[:, None]).sum(dim=(1, 2, 3))
+            norm = inside.sum(dim=(1, 2)).clamp(min=1.0) * self.kernels.shape[0]
+            loss = loss + o.orient_proto_weight * (diff / norm / area.clamp(min=1e-3) ** 0.5).sum()
+        return loss
+
+
+class CrackSegmentationModel(SegmentationModel):
+    """SegmentationModel whose criterion is CrackSegLoss (options kept as a plain dict so it pickles)."""
+
+    crack_loss: dict = {}
+
+    def init_criterion(self):
+        return CrackSegLoss(self, LossOptions(**self.crack_loss))
+
+
+class RandomBlurNoise:
+    """Ultralytics transform: with probability p, motion/defocus blur and Gaussian noise."""
+
+    def __init__(self, p: float, seed: int = 0):
+        self.p = p
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, labels: dict) -> dict:
+        if self.rng.random() >= self.p:
+            return labels
+        img = labels["img"]
+        kind = self.rng.integers(3)
+        if kind == 0:  # motion blur along a random direction
+            n = int(self.rng.integers(3, 8))
+            k = np.zeros((n, n), np.float32)
+            k[n // 2, :] = 1.0 / n
+            rot = cv2.getRotationMatrix2D(((n - 1) / 2, (n - 1) / 2), float(self.rng.uniform(0, 180)), 1.0)
+            k = cv2.warpAffine(k, rot, (n, n))
+            img = cv2.filter2D(img, -1, k / max(k.sum(), 1e-6))
+        elif kind == 1:
+            img = cv2.GaussianBlur(img, (0, 0), float(self.rng.uniform(0.5, 1.5)))
+        noise = self.rng.normal(0.0, self.rng.uniform(1.0, 8.0), img.shape)
+        labels["img"] = np.clip(img.astype(np.float32) + noise, 0, 255).astype(np.uint8)
+        return labels
+
+
+class CrackSegTrainer(SegmentationTrainer):
+    """SegmentationTrainer with the crack loss options and the blur/noise augmentation."""
+
+    loss_options = LossOptions()
+
+    def get_model(self, cfg=None, weights=None, verbose=True):
+        model = CrackSegmentationModel(cfg, nc=self.data["nc"], ch=self.data["channels"], verbose=verbose)
+        model.crack_loss = asdict(self.loss_options)
+        if weights:
+            model.load(weights)
+        return model
+
+    def build_dataset(self, img_path, mode="train", batch=None):
+        dataset = super().build_dataset(img_path, mode, batch)
+        if mode == "train" and self.loss_options.blur_p > 0:
+            build = dataset.build_transforms
+            blur = RandomBlurNoise(self.loss_options.blur_p, seed=int(self.args.seed))
+
+            def add_blur(transforms):
+                transforms.insert(len(transforms.transforms) - 1, blur)  # before Format (to tensors)
+                return transforms
+
+            dataset.build_transforms = lambda hyp: add_blur(build(hyp))
+            add_blur(dataset.transforms)
+        return dataset

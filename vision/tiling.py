@@ -1,0 +1,167 @@
+"""Tiled detection of large inputs and merging of instances into physical cracks.
+
+A strip stretch or a high-resolution frame is cut into model-sized tiles that overlap, so a crack
+on a tile border is seen whole by at least one tile. Instances from all tiles (and, through
+:func:`merge_instances`, from overlapping frames) are grouped when their masks touch; a group
+becomes one instance whose mask is the confidence-weighted vote of its members over the pixels
+each member's tile actually saw, and whose confidence is the area-weighted mean. Members and
+groups below the minimum confidence (0.3) are dropped, so one physical crack is one instance.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from vision.yolo_seg import Instance, YoloSegModel
+
+MIN_CONFIDENCE = 0.3
+
+
+@dataclass
+class Seen:
+    """An instance in global pixels plus the window (x0, y0, x1, y1) of the tile that produced it."""
+    instance: Instance
+    window: tuple[int, int, int, int]
+
+
+def tile_origins(length: int, tile: int, overlap: int) -> list[int]:
+    """Start offsets of tiles covering [0, length) with at least `overlap` px shared."""
+    if length <= tile:
+        return [0]
+    step = max(1, tile - overlap)
+    starts = list(range(0, length - tile, step)) + [length - tile]
+    return sorted(set(starts))
+
+
+def _shift(inst: Instance, dx: int, dy: int) -> Instance:
+    x0, y0, x1, y1 = inst.box
+    return Instance((x0 + dx, y0 + dy, x1 + dx, y1 + dy), inst.mask, inst.confidence, inst.class_id)
+
+
+def _touching(a: Instance, b: Instance, gap_px: int) -> bool:
+    ax0, ay0, ax1, ay1 = a.box
+    bx0, by0, bx1, by1 = b.box
+    x0, y0 = max(ax0, bx0) - gap_px, max(ay0, by0) - gap_px
+    x1, y1 = min(ax1, bx1) + gap_px, min(ay1, by1) + gap_px
+    if x1 <= x0 or y1 <= y0:
+        return False
+    # compare the masks on the shared window, a's mask grown by gap_px
+    def crop(inst: Instance) -> np.ndarray:
+        out = np.zeros((y1 - y0, x1 - x0), bool)
+        ix0, iy0, ix1, iy1 = inst.box
+        sx0, sy0 = max(ix0, x0), max(iy0, y0)
+        sx1, sy1 = min(ix1, x1), min(iy1, y1)
+        if sx1 > sx0 and sy1 > sy0:
+            out[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = inst.mask[sy0 - iy0:sy1 - iy0, sx0 - ix0:sx1 - ix0]
+        return out
+    ma, mb = crop(a), crop(b)
+    if not ma.any() or not mb.any():
+        return False
+    k = 2 * gap_px + 1
+    grown = cv2.dilate(ma.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+    return bool((grown & mb).any())
+
+
+def merge_instances(seen: list[Seen], min_confidence: float = MIN_CONFIDENCE,
+                    gap_px: int = 2) -> list[Instance]:
+    """Group touching instances and aggregate each group into one instance (see module doc)."""
+    seen = [s for s in seen if s.instance.confidence >= min_confidence]
+    n = len(seen)
+    parent = list(range(n))
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i in range(n):
+        for j in range(i + 1, n):
+            if find(i) != find(j) and _touching(seen[i].instance, seen[j].instance, gap_px):
+                parent[find(i)] = find(j)
+    groups: dict[int, list[Seen]] = {}
+    for i in range(n):
+        groups.setdefault(find(i), []).append(seen[i])
+    merged = []
+    for members in groups.values():
+        inst = _aggregate(members)
+        if inst is not None and inst.confidence >= min_confidence:
+            merged.append(inst)
+    merged.sort(key=lambda m: -m.confidence)
+    return merged
+
+
+def _aggregate(members: list[Seen]) -> Instance | None:
+    if len(members) == 1:
+        return members[0].instance
+    x0 = min(m.instance.box[0] for m in members); y0 = min(m.instance.box[1] for m in members)
+    x1 = max(m.instance.box[2] for m in members); y1 = max(m.instance.box[3] for m in members)
+    votes = np.zeros((y1 - y0, x1 - x0), np.float32)
+    seen_weight = np.zeros_like(votes)
+    # one vote per tile: a tile's answer at a pixel is the union of its members there
+    by_window: dict[tuple[int, int, int, int], list[Instance]] = {}
+    for m in members:
+        by_window.setdefault(m.window, []).append(m.instance)
+    for (wx0, wy0, wx1, wy1), insts in by_window.items():
+        c = max(i.confidence for i in insts)
+        union = np.zeros_like(votes, dtype=bool)
+        for i in insts:
+            ix0, iy0, ix1, iy1 = i.box
+            union[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0] |= i.mask
+        sx0, sy0, sx1, sy1 = max(wx0, x0), max(wy0, y0), min(wx1, x1), min(wy1, y1)
+        if sx1 > sx0 and sy1 > sy0:
+            seen_weight[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] += c
+        votes += c * union
+    mask = votes >= 0.5 * np.maximum(seen_weight, 1e-6)
+    mask &= votes > 0
+    if not mask.any():
+        return None
+    areas = np.array([m.instance.area_px for m in members], np.float64)
+    confs = np.array([m.instance.confidence for m in members])
+    conf = float((areas * confs).sum() / max(areas.sum(), 1.0))
+    ys, xs = np.nonzero(mask)
+    bx0, by0, bx1, by1 = xs.min(), ys.min(), xs.max() + 1, ys.max() + 1
+    return Instance((int(x0 + bx0), int(y0 + by0), int(x0 + bx1), int(y0 + by1)),
+                    mask[by0:by1, bx0:bx1], conf, members[0].instance.class_id)
+
+
+class TiledDetector:
+    """Runs a YoloSegModel over inputs of any size: one pass when it fits, overlapping tiles otherwise."""
+
+    def __init__(self, model: YoloSegModel, overlap_frac: float = 0.25,
+                 min_confidence: float = MIN_CONFIDENCE):
+        self.model = model
+        self.overlap_frac = overlap_frac
+        self.min_confidence = min_confidence
+
+    def close(self) -> None:
+        self.model.close()
+
+    def __enter__(self) -> "TiledDetector":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def detect_seen(self, image_bgr: np.ndarray, valid: np.ndarray | None = None) -> list[Seen]:
+        """Raw per-tile instances in image pixels (tiles with no valid pixel are skipped)."""
+        h, w = image_bgr.shape[:2]
+        tw, th = self.model.input_size
+        # a frame a little larger than the model is still one pass (the letterbox downsizes it)
+        if w <= tw * 1.25 and h <= th * 1.25:
+            return [Seen(i, (0, 0, w, h)) for i in self.model.predict(image_bgr)]
+        out = []
+        for y in tile_origins(h, th, int(th * self.overlap_frac)):
+            for x in tile_origins(w, tw, int(tw * self.overlap_frac)):
+                window = (x, y, min(x + tw, w), min(y + th, h))
+                if valid is not None and not valid[window[1]:window[3], window[0]:window[2]].any():
+                    continue
+                tile = image_bgr[window[1]:window[3], window[0]:window[2]]
+                out.extend(Seen(_shift(i, x, y), window) for i in self.model.predict(tile))
+        return out
+
+    def detect(self, image_bgr: np.ndarray, valid: np.ndarray | None = None) -> list[Instance]:
+        """Merged instances (one per physical crack) in image pixels."""
+        return merge_instances(self.detect_seen(image_bgr, valid), self.min_confidence)
