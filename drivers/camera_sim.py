@@ -167,7 +167,7 @@ class SimCamera(Camera):
             gain = self._renderer.vignette * np.float32(g)
             if self._shadows is not None:
                 wnd = self._renderer.current_window
-                gain = gain * self._shadows.sample(wnd.k0, wnd.k1, self._renderer.last_map)
+                gain = gain * self._shadows.sample(wnd.k0, wnd.k1, self._renderer.last_map, wnd.row0)
             img = self._noise.apply(cv2.multiply(optical, cv2.cvtColor(gain, cv2.COLOR_GRAY2BGR), dtype=cv2.CV_32F))
         if self._truth is not None:
             self._truth.frame(seq, t_ns, pose, speed, dist)

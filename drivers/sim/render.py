@@ -33,11 +33,11 @@ class CameraPose:
 
 
 class _Window:
-    """A contiguous stretch of road sections, motion-blurred and as a pyramid."""
+    """Road sections k0..k1, rows row0..row1 of them, motion-blurred and as a pyramid."""
 
-    def __init__(self, road: VirtualRoad, k0: int, k1: int, blur_px: float):
-        self.k0, self.k1, self.blur_px = k0, k1, blur_px
-        tex = np.concatenate([road.section(k)[0] for k in range(k0, k1 + 1)], axis=1)
+    def __init__(self, road: VirtualRoad, k0: int, k1: int, row0: int, row1: int, blur_px: float):
+        self.k0, self.k1, self.row0, self.row1, self.blur_px = k0, k1, row0, row1, blur_px
+        tex = np.concatenate([road.section(k)[0][row0:row1] for k in range(k0, k1 + 1)], axis=1)
         if blur_px >= 0.25:
             n = int(math.ceil(blur_px)) + 1
             kern = np.zeros((1, n), np.float32)
@@ -51,8 +51,8 @@ class _Window:
             self.levels.append(cv2.pyrDown(self.levels[-1]))
         self.col0 = k0 * road.section_cols
 
-    def covers(self, k0: int, k1: int) -> bool:
-        return self.k0 <= k0 and k1 <= self.k1
+    def covers(self, k0: int, k1: int, row0: int, row1: int) -> bool:
+        return self.k0 <= k0 and k1 <= self.k1 and self.row0 <= row0 and row1 <= self.row1
 
 
 class GroundRenderer:
@@ -64,32 +64,33 @@ class GroundRenderer:
         w, h = model.width, model.height
         rays = model.pixel_rays()
         self._n = np.ascontiguousarray((rays[..., :2] / rays[..., 2:3]).reshape(-1, 1, 2).astype(np.float32))
-        self._rays = rays.reshape(-1, 3)
         self._max_off_axis_deg = float(np.degrees(np.arccos(np.clip(rays[..., 2].min(), -1, 1))))
+        # the sky test needs the rays; most mounts never see the horizon (saves 6 MB)
+        self._rays = rays.reshape(-1, 3).astype(np.float32) if model.tilt_deg + self._max_off_axis_deg > 80 else None
         # vignetting of a real lens: cos^3 of the off-axis angle, softened
         cos = rays[..., 2].astype(np.float32)
         self.vignette = (0.55 + 0.45 * cos ** 3).astype(np.float32)
         nominal = CameraPose(0.0, 0.0, model.height_m, 0.0, model.tilt_deg)
-        self._footprint_x, self._level_weights = self._nominal_geometry(nominal)
+        self._footprint_x, self._footprint_y, self._level_weights = self._nominal_geometry(nominal)
         self._window: _Window | None = None
         self.current_window: _Window | None = None
         self.last_map: np.ndarray | None = None
 
     # ---- geometry ------------------------------------------------------------
-    def ground_homography(self, pose: CameraPose, col0: int = 0) -> np.ndarray:
-        """3x3 map from normalised undistorted camera coords to texture px (global col - col0)."""
+    def ground_homography(self, pose: CameraPose, col0: int = 0, row0: int = 0) -> np.ndarray:
+        """3x3 map from normalised undistorted camera coords to texture px (col - col0, row - row0)."""
         R = rot_z(pose.heading_rad) @ camera_axes_in_vehicle(pose.pitch_deg)
         cx, cy, cz = pose.x_m, pose.y_m, pose.z_m
         A = np.stack([cx * R[2] - cz * R[0], cy * R[2] - cz * R[1], R[2]])
         r = self.road.r_m
         T = np.array([[1 / r, 0, -self.road.x_start_m / r - 0.5 - col0],
-                      [0, -1 / r, self.road.width_m / (2 * r) - 0.5],
+                      [0, -1 / r, self.road.width_m / (2 * r) - 0.5 - row0],
                       [0, 0, 1]])
         return T @ A
 
-    def sampling_map(self, pose: CameraPose, col0: int = 0) -> np.ndarray:
+    def sampling_map(self, pose: CameraPose, col0: int = 0, row0: int = 0) -> np.ndarray:
         """(H, W, 2) float32 texture coordinates (u, v) that every image pixel sees."""
-        H = self.ground_homography(pose, col0)
+        H = self.ground_homography(pose, col0, row0)
         m = cv2.perspectiveTransform(self._n, H)
         return m.reshape(self.model.height, self.model.width, 2)
 
@@ -103,18 +104,22 @@ class GroundRenderer:
         b = np.clip(1.0 - level, 0, 1)          # weight of level 0 against (1, 2)
         sky = self._sky_mask(pose)
         ground_u = m[..., 0][~sky] if sky is not None else m[..., 0].ravel()
+        ground_v = m[..., 1][~sky] if sky is not None else m[..., 1].ravel()
         r = self.road.r_m
-        fx = (float(ground_u.min()) * r, float(ground_u.max()) * r)
-        fx = (fx[0] + self.road.x_start_m, fx[1] + self.road.x_start_m)
+        fx = ((float(ground_u.min()) + 0.5) * r + self.road.x_start_m,
+              (float(ground_u.max()) + 0.5) * r + self.road.x_start_m)
+        # seen ground y relative to the camera (row 0 is y = width/2)
+        fy = (self.road.width_m / 2 - (float(ground_v.max()) + 0.5) * r,
+              self.road.width_m / 2 - (float(ground_v.min()) + 0.5) * r)
         use = [b > 0, (b < 1) & (a > 0), (b < 1) & (a < 1)]
         bands = []
         for u in use:
             rows = np.flatnonzero(u.any(axis=1))
             bands.append((int(rows[0]), int(rows[-1]) + 1) if rows.size else (0, 0))
-        return fx, (np.ascontiguousarray(a), np.ascontiguousarray(b), bands)
+        return fx, fy, (np.ascontiguousarray(a), np.ascontiguousarray(b), bands)
 
     def _sky_mask(self, pose: CameraPose) -> np.ndarray | None:
-        if pose.pitch_deg + self._max_off_axis_deg < 88.0:
+        if pose.pitch_deg + self._max_off_axis_deg < 88.0 or self._rays is None:
             return None
         R = rot_z(pose.heading_rad) @ camera_axes_in_vehicle(pose.pitch_deg)
         dz = self._rays @ R[2]
@@ -122,17 +127,29 @@ class GroundRenderer:
 
     # ---- rendering ---------------------------------------------------------------
     def _window_for(self, pose: CameraPose, blur_px: float) -> _Window:
-        far = max(abs(self._footprint_x[0]), abs(self._footprint_x[1])) + 0.15
-        sec_m = self.road.section_cols * self.road.r_m
-        lo = pose.x_m + min(self._footprint_x[0], -far * abs(math.sin(pose.heading_rad))) - 0.1
-        hi = pose.x_m + self._footprint_x[1] + 0.1 + blur_px * self.road.r_m
-        k0 = int(np.clip(math.floor((lo - self.road.x_start_m) / sec_m), 0, self.road.n_sections - 1))
-        k1 = int(np.clip(math.floor((hi - self.road.x_start_m) / sec_m), 0, self.road.n_sections - 1))
+        road = self.road
+        far = max(abs(self._footprint_x[0]), abs(self._footprint_x[1]), abs(self._footprint_y[0]),
+                  abs(self._footprint_y[1])) + 0.15
+        sway = far * abs(math.sin(pose.heading_rad)) + 0.1          # heading turns the footprint
+        sec_m = road.section_cols * road.r_m
+        lo = pose.x_m + self._footprint_x[0] - sway
+        hi = pose.x_m + self._footprint_x[1] + sway + blur_px * road.r_m
+        k0 = int(np.clip(math.floor((lo - road.x_start_m) / sec_m), 0, road.n_sections - 1))
+        k1 = int(np.clip(math.floor((hi - road.x_start_m) / sec_m), 0, road.n_sections - 1))
+        # only the rows the camera can see laterally: half the memory and work on a 3 m road
+        y_hi = pose.y_m + self._footprint_y[1] + sway
+        y_lo = pose.y_m + self._footprint_y[0] - sway
+        r0 = int(np.clip((road.width_m / 2 - y_hi) / road.r_m, 0, road.rows))
+        r1 = int(np.clip(math.ceil((road.width_m / 2 - y_lo) / road.r_m), 0, road.rows))
         wnd = self._window
         bq = round(blur_px * 4) / 4
-        if wnd is None or not wnd.covers(k0, k1) or wnd.blur_px != bq:
-            # one section of look-ahead, so a forward drive rebuilds once per section
-            wnd = self._window = _Window(self.road, k0, min(k1 + 1, self.road.n_sections - 1), bq)
+        if wnd is None or not wnd.covers(k0, k1, r0, r1) or wnd.blur_px != bq:
+            # one section of look-ahead, so a forward drive rebuilds once per section; rows on a
+            # 64-row grid with a margin, so lateral wander does not rebuild
+            q = 64
+            r0q = max(0, (r0 - q) // q * q)
+            r1q = min(road.rows, -(-(r1 + q) // q) * q)
+            wnd = self._window = _Window(road, k0, min(k1 + 1, road.n_sections - 1), r0q, r1q, bq)
         return wnd
 
     def render(self, pose: CameraPose, speed_mps: float = 0.0, exposure_s: float = 0.0,
@@ -140,7 +157,7 @@ class GroundRenderer:
         """Optical image (H, W, 3) uint8: texture seen from ``pose``, blurred, anti-aliased."""
         blur_px = abs(speed_mps) * exposure_s / self.road.r_m if motion_blur else 0.0
         wnd = self._window_for(pose, blur_px)
-        m = self.sampling_map(pose, wnd.col0)
+        m = self.sampling_map(pose, wnd.col0, wnd.row0)
         self.current_window, self.last_map = wnd, m      # for light fields sampled the same way
         a, b, bands = self._level_weights
         h, w = self.model.height, self.model.width

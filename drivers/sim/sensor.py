@@ -93,10 +93,12 @@ class ShadowField:
         self._cache = {key: light}              # one window at a time: bounded memory
         return light
 
-    def sample(self, k0: int, k1: int, tex_map: np.ndarray) -> np.ndarray:
-        """Light factor (H, W) for a texture sampling map of the window starting at section k0."""
+    def sample(self, k0: int, k1: int, tex_map: np.ndarray, row0: int = 0) -> np.ndarray:
+        """Light factor (H, W) for a texture sampling map of a window (sections k0.., rows row0..)."""
         scale = self.road.r_m / self.r_m
         m = tex_map * scale + (0.5 * scale - 0.5)
+        if row0:
+            m[..., 1] += row0 * scale
         return cv2.remap(self.window(k0, k1), m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
