@@ -71,7 +71,7 @@ def along_crack_mean(phi: np.ndarray, theta: np.ndarray, params: MembershipParam
         cv2.line(ker, (int(round(c - c * math.cos(a))), int(round(c - c * math.sin(a)))),
                  (int(round(c + c * math.cos(a))), int(round(c + c * math.sin(a)))), 1.0, 1)
         ker /= ker.sum()
-        out[sel] = cv2.filter2D(phi, cv2.CV_32F, ker, borderType=cv2.BORDER_REPLICATE)[sel]
+        np.copyto(out, cv2.filter2D(phi, cv2.CV_32F, ker, borderType=cv2.BORDER_REPLICATE), where=sel)
     return out
 
 
@@ -91,7 +91,12 @@ class Membership:
 
     def p(self, weight: np.ndarray) -> np.ndarray:
         """p_b for a per-pixel weight (lambda1 or lambda2)."""
-        return np.power(self.lam, weight) * np.power(self.psi, 1.0 - weight)
+        # exp of a weighted log-sum: one transcendental pass instead of two powers
+        return np.exp(weight * self._log_lam + (1.0 - weight) * self._log_psi)
+
+    def __post_init__(self) -> None:
+        self._log_lam = np.log(np.maximum(self.lam, 1e-12))
+        self._log_psi = np.log(np.maximum(self.psi, 1e-12))
 
 
 def membership(phi: np.ndarray, stats: LocalStats, geo: Geometry,

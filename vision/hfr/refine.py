@@ -67,11 +67,22 @@ def grey(image_bgr: np.ndarray, smooth_sigma_px: float) -> np.ndarray:
 
 @dataclass
 class Analysis:
-    """Everything about one image and its seeds that does not depend on k1 and k2."""
+    """Everything about one image and its seeds that does not depend on k1 and k2.
+
+    Arrays cover only ``box`` (y0, y1, x0, x1), the seeds' bounding box plus the reach of
+    the windows and of the dilation: nothing outside it can become crack."""
     c0: np.ndarray
     landscape: np.ndarray
     roi: np.ndarray
     membership: object
+    box: tuple[int, int, int, int]
+    shape: tuple[int, int]
+
+    def full(self, crop: np.ndarray) -> np.ndarray:
+        out = np.zeros(self.shape, bool)
+        y0, y1, x0, x1 = self.box
+        out[y0:y1, x0:x1] = crop
+        return out
 
 
 def analyse(image_bgr: np.ndarray, seed: np.ndarray, cfg: HfrConfig) -> Analysis | None:
@@ -83,22 +94,29 @@ def analyse(image_bgr: np.ndarray, seed: np.ndarray, cfg: HfrConfig) -> Analysis
     c0 = seed.astype(bool) if seed.dtype == bool else seed > 0
     if not c0.any():
         return None
+    ys, xs = np.nonzero(c0.any(axis=1))[0], np.nonzero(c0.any(axis=0))[0]
+    m = cfg.windows.size_px // 2 + cfg.windows.search_px + cfg.morphology.grow_steps + 8
+    h, w = phi.shape
+    box = (max(ys[0] - m, 0), min(ys[-1] + m + 1, h), max(xs[0] - m, 0), min(xs[-1] + m + 1, w))
+    y0, y1, x0, x1 = box
+    phi, c0 = phi[y0:y1, x0:x1], c0[y0:y1, x0:x1]
     geo = geometry(phi, cfg.membership)
     landscape = directional_gradient(geo.gx, geo.gy, geo.theta)
     stats = local_statistics(phi, c0, landscape, cfg.windows)
-    return Analysis(c0, landscape, stats.roi, membership(phi, stats, geo, cfg.membership))
+    return Analysis(c0, landscape, stats.roi, membership(phi, stats, geo, cfg.membership), box, (h, w))
 
 
 def condition(a: Analysis, cfg: HfrConfig, stages: Stages = "full") -> Refined:
     """Stages 3b-4 (dilate, erode with the entropy feedback, watershed) for cfg's k1, k2."""
+    F = a.full
     if stages == "erosion":
         c2, k2 = erode_phase(a.c0, a.membership, cfg.morphology)
-        return Refined(c2, a.c0, a.c0, c2, k2)
+        return Refined(F(c2), F(a.c0), F(a.c0), F(c2), k2)
     c1 = dilate_phase(a.c0, a.membership, a.roi, cfg.morphology)
     if stages == "dilation":
-        return Refined(c1, a.c0, c1, c1, cfg.morphology.k2)
+        return Refined(F(c1), F(a.c0), F(c1), F(c1), cfg.morphology.k2)
     c2, k2 = erode_phase(c1, a.membership, cfg.morphology)
-    return Refined(flood(c2, c1, a.landscape, cfg.watershed), a.c0, c1, c2, k2)
+    return Refined(F(flood(c2, c1, a.landscape, cfg.watershed)), F(a.c0), F(c1), F(c2), k2)
 
 
 def refine(image_bgr: np.ndarray, seed: np.ndarray, cfg: HfrConfig | None = None,

@@ -20,7 +20,7 @@ _RING = np.ones((3, 3), np.uint8)
 
 @dataclass
 class WatershedParams:
-    levels: int = opt(24, min=2, max=256, help="flooding levels of the gradient landscape")
+    levels: int = opt(12, min=2, max=256, help="flooding levels of the gradient landscape")
 
 
 def directional_gradient(gx: np.ndarray, gy: np.ndarray, theta: np.ndarray) -> np.ndarray:

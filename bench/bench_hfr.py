@@ -1,0 +1,153 @@
+"""HFR benchmark: accuracy of the variants on held-back photographs, refinement speed
+against YOLO inference in the same run, and a simulated run measured against its truth.
+
+    .venv/bin/python -m bench.bench_hfr --data ../shared/data/cfd --split models/split.json [--sim 6]
+
+Seeds come from the shipped YOLO model (``--seeds yolo``, the default) or, when no model
+exists yet, from a coarse detector simulated from the labels (``--seeds coarse-truth``,
+then there is no YOLO timing). Refinement time excludes the seed detector; both are
+measured per megapixel on the same images in the same process, one thread each.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vision import metrics as M
+from vision.hfr.refine import load_hfr_config, analyse, condition
+
+STAGES = {"yolo+dilation": "dilation", "yolo+erosion": "erosion", "yolo+hfr": "full"}
+
+
+def val_stems(split: Path) -> list[str]:
+    d = json.loads(split.read_text())
+    key = "val" if "val" in d else "validation"
+    return [Path(str(n)).stem for n in d[key]]
+
+
+def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg) -> dict:
+    from tools.calibrate_hfr import read_pair, seed_function
+    make_seed = seed_function(seeds)
+    classical = None
+    try:
+        from vision.refine_variants import base_detector
+        classical = base_detector("classical")
+    except (ImportError, KeyError) as e:
+        print(f"(no classical detector: hfr-only skipped: {e})", file=sys.stderr)
+    names = ["yolo", *STAGES, "hfr-only"] if classical else ["yolo", *STAGES]
+    counts = {n: [M.PixelCounts(), M.PixelCounts(), [], {}] for n in names}
+    t_seed = t_refine = 0.0
+    mpix = 0.0
+    for stem in stems:
+        img, truth = read_pair(data, stem)
+        mpix += img.shape[0] * img.shape[1] / 1e6
+        t0 = time.perf_counter()
+        seed = make_seed(img, truth)
+        t_seed += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        a = analyse(img, seed, cfg)
+        full = condition(a, cfg, "full").mask if a is not None else np.zeros_like(truth)
+        t_refine += time.perf_counter() - t0
+        preds = {"yolo": seed, "yolo+hfr": full}
+        for n in ("yolo+dilation", "yolo+erosion"):
+            preds[n] = condition(a, cfg, STAGES[n]).mask if a is not None else np.zeros_like(truth)
+        if classical:
+            cs = np.asarray(classical(img)) > 0
+            ca = analyse(img, cs, cfg)
+            preds["hfr-only"] = condition(ca, cfg, "full").mask if ca is not None else np.zeros_like(truth)
+        for n, p in preds.items():
+            c = counts[n]
+            c[0] += M.pixel_counts(p, truth)
+            c[1] += M.pixel_counts(p, truth, 2)
+            c[2].append(M.cl_dice(p, truth))
+            st = M.detection_state(p, truth)
+            c[3][st] = c[3].get(st, 0) + 1
+    rows = {}
+    for n, (e, t, cl, states) in counts.items():
+        rows[n] = {"precision": e.precision, "recall": e.recall, "f1": e.f1, "iou": e.iou,
+                   "precision_tol2": t.precision, "recall_tol2": t.recall, "f1_tol2": t.f1, "iou_tol2": t.iou,
+                   "cldice": float(np.mean(cl)), "states": states}
+    speed = {"images": len(stems), "megapixels": round(mpix, 3),
+             "seed_ms_per_mp": round(1000 * t_seed / mpix, 1), "hfr_ms_per_mp": round(1000 * t_refine / mpix, 1),
+             "hfr_over_seed": round(t_refine / t_seed, 3) if seeds == "yolo" else None}
+    return {"variants": rows, "speed": speed}
+
+
+def sim_run(distance_m: float, seeds: str) -> dict:
+    """Render a drive, stitch it, run rover-hfr, measure the simulator's crack mask the same way."""
+    from drivers.sim.offline import render_bundle
+    from drivers.sim.truth import load_truth
+    from rover.config import load_config
+    from tools.hfr import HfrOptions, run_hfr
+    from vision.cli import stitch_bundle
+    from vision.strip_store import StripStore
+    cfg = load_config(None, {"sim": {"road": {"length_m": distance_m + 3}}})
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        b = Path(tmp) / "20261214T060000Z_sim01"
+        t0 = time.perf_counter()
+        render_bundle(cfg, b, distance_m)
+        out["render_s"] = round(time.perf_counter() - t0, 1)
+        t0 = time.perf_counter()
+        stitch_bundle(b, progress=False)
+        out["stitch_s"] = round(time.perf_counter() - t0, 1)
+        det = None
+        if seeds == "coarse-truth":
+            det = lambda name: (lambda bgr: np.zeros(bgr.shape[:2], np.uint8))
+        res = run_hfr(b, HfrOptions(progress=False), say=lambda m: print(m, file=sys.stderr), detector=det)
+        out["hfr_s"] = round(res.seconds, 1)
+        out["notes"] = res.notes
+        met = json.loads((b / "hfr" / "metrics.json").read_text())
+        store = StripStore.open(b)
+        u0, v0, u1, v1 = store.extent
+        xy0, xy1 = store.pixel_to_run(np.array([[u0, v0], [u1, v1]]))
+        truth = load_truth(b / "sim")
+        x0, x1 = max(xy0[0], truth.x_range_m[0]), min(xy1[0], truth.x_range_m[1])
+        _, mask = truth.texture(x0, x1)
+        r_mm = truth.meta["resolution_mm"]
+        # the strip's lateral band only (the camera does not see the whole road width)
+        tv = truth.ground_to_texture_px(np.array([[x0, xy0[1]], [x0, xy1[1]]]), x0)[:, 1]
+        band = mask[int(max(tv.min(), 0)):int(min(tv.max(), mask.shape[0]))]
+        s = M.measure_cracks(band, min_length_px=30 / r_mm)
+        out["truth"] = {"count": s.count, "total_length_m": round(s.total_length_px * r_mm / 1000, 3),
+                        "mean_width_mm": round(s.mean_width_px * r_mm, 2), "max_width_mm": round(s.max_width_px * r_mm, 2)}
+        out["hfr"] = {k: met["run"][k] for k in ("count", "total_length_m", "mean_width_mm", "max_width_mm")}
+        out["strip_m"] = round(float(xy1[0] - xy0[0]), 2)
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", type=Path, default=Path("../shared/data/cfd"))
+    ap.add_argument("--split", type=Path, default=Path("models/split.json"))
+    ap.add_argument("--seeds", default="yolo", choices=("yolo", "coarse-truth"))
+    ap.add_argument("--sim", type=float, default=0.0, help="also a simulated drive of this many metres")
+    a = ap.parse_args(argv)
+    import onnxruntime  # noqa: F401  (fail early if missing)
+    cv2.setNumThreads(1)
+    cfg = load_hfr_config()
+    res = {"seeds": a.seeds, "k1": cfg.morphology.k1, "k2": cfg.morphology.k2}
+    res.update(photo_accuracy(a.data, val_stems(a.split), a.seeds, cfg))
+    print("| variant | P | R | F1 | IoU | P@2px | R@2px | F1@2px | IoU@2px | clDice | states |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for n, r in res["variants"].items():
+        print(f"| {n} | {r['precision']:.3f} | {r['recall']:.3f} | {r['f1']:.3f} | {r['iou']:.3f} | "
+              f"{r['precision_tol2']:.3f} | {r['recall_tol2']:.3f} | {r['f1_tol2']:.3f} | {r['iou_tol2']:.3f} | "
+              f"{r['cldice']:.3f} | {r['states']} |")
+    print("speed:", res["speed"])
+    if a.sim > 0:
+        res["sim"] = sim_run(a.sim, a.seeds)
+        print("sim:", res["sim"])
+    print(json.dumps(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
