@@ -48,6 +48,18 @@ VARIANTS: dict[str, Callable[[], Segmenter]] = {
 }
 
 
+def _refined_factory(name: str) -> Callable[[], Segmenter]:
+    # HFR ablation variants (vision/refine_variants.py), seeded by the detectors above
+    def factory() -> Segmenter:
+        from vision.refine_variants import make_variant
+        return make_variant(name)
+    return factory
+
+
+for _name in ("yolo+dilation", "yolo+erosion", "yolo+hfr", "hfr-only"):
+    VARIANTS[_name] = _refined_factory(_name)
+
+
 class Counts:
     """Pixel counts summed over a set of images."""
 

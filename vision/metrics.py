@@ -56,10 +56,10 @@ class PixelCounts:
 
     @property
     def iou(self) -> float:
-        # P*R/(P+R-P*R) equals tp/(|pred|+|true|-tp) when matching is exact.
-        p, r = self.precision, self.recall
-        d = p + r - p * r
-        return p * r / d if d > 0 else 0.0
+        # F1/(2-F1) is tp/(|pred|+|true|-tp) when matching is exact; with a tolerance it is
+        # the same identity rover-eval uses for iou_tol2.
+        f = self.f1
+        return f / (2.0 - f) if f > 0 else 0.0
 
     def scores(self) -> dict[str, float]:
         return {"precision": self.precision, "recall": self.recall, "f1": self.f1, "iou": self.iou}
