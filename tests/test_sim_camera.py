@@ -250,3 +250,24 @@ def test_shadow_field_is_world_fixed_and_mottled(road):
     with SimCamera(cfg, vehicle, clock=clock, pace=False, road=road) as cam:
         cam.start()
         assert cam.capture(1.0).image.shape == (240, 320, 3)
+
+
+def test_marker_with_heading_and_lateral_offset(road):
+    r = VirtualRoad(make_cfg().sim.road)
+    xy = (1.6, 0.55)
+    r.paint_disc(xy, 0.008, (255, 0, 255))
+    model = CameraModel.default(320, 240)
+    pose = CameraPose(1.0, 0.35, 0.6, 0.3, 31.0)          # 17 degrees off the road axis
+    img = GroundRenderer(model, r).render(pose)
+    exp = expected_pixel(model, pose, xy)
+    u, v = int(round(exp[0])), int(round(exp[1]))
+    found = magenta_centroid(img[v - 14:v + 15, u - 14:u + 15]) + (u - 14, v - 14)
+    assert np.linalg.norm(found - exp) < 1.0
+
+
+def test_steep_tilt_sees_the_sky_above_the_horizon(road):
+    model = CameraModel.default(320, 240, hfov_deg=90, tilt_deg=70)
+    img = GroundRenderer(model, road).render(CameraPose(1.0, 0.0, 0.6, 0.0, 70.0))
+    top = img[:5].reshape(-1, 3)
+    assert (top == (205, 200, 190)).all(axis=1).mean() > 0.9           # sky at the top
+    assert not (img[-5:].reshape(-1, 3) == (205, 200, 190)).all(axis=1).any()

@@ -68,10 +68,15 @@ class ShadowField:
         sec_m = self.sec_cols * self.r_m
         cx = self.road.x_start_m + (k + rng.random()) * sec_m
         cy = rng.uniform(-self.road.width_m / 2, self.road.width_m / 2)
-        n = int(rng.integers(40, 90))
-        xs = cx + rng.normal(0, 0.35, n)
-        ys = cy + rng.normal(0, 0.45, n)
-        rs = rng.uniform(0.03, 0.12, n)
+        # a crown: many small leaf clusters around a few branches, sun flecks between them
+        n_branch = int(rng.integers(3, 7))
+        bx = cx + rng.normal(0, 0.3, n_branch)
+        by = cy + rng.normal(0, 0.4, n_branch)
+        n = int(rng.integers(150, 300))
+        pick = rng.integers(0, n_branch, n)
+        xs = bx[pick] + rng.normal(0, 0.12, n)
+        ys = by[pick] + rng.normal(0, 0.12, n)
+        rs = rng.uniform(0.012, 0.045, n)
         return list(zip(xs, ys, rs))
 
     def window(self, k0: int, k1: int) -> np.ndarray:
@@ -88,7 +93,7 @@ class ShadowField:
                 v = (self.road.width_m / 2 - by) / self.r_m
                 rad = br / self.r_m
                 cv2.circle(field, (int(round(u)), int(round(v))), max(1, int(round(rad))), 1.0, -1, cv2.LINE_AA)
-        field = cv2.GaussianBlur(field, (0, 0), 1.5)
+        field = cv2.GaussianBlur(field, (0, 0), 0.8)     # penumbra of about a centimetre
         light = (1.0 - SHADOW_DEPTH * np.clip(field, 0, 1)).astype(np.float32)
         self._cache = {key: light}              # one window at a time: bounded memory
         return light
