@@ -147,7 +147,7 @@ def test_patch_head_and_delete_follow_tus(server):
     assert resp.status == 204 and resp.getheader("Upload-Offset") == "1000"
     upload_dir = server.data / "partial" / url.rsplit("/", 1)[1]
     assert (upload_dir / "data").read_bytes() == data[:1000]
-    assert json.loads((upload_dir / "info.json").read_text())["sha256"] == hashlib.sha256(data[:1000]).hexdigest()
+    assert json.loads((upload_dir / "info.json").read_text())["offset"] == 1000
     assert request(server, "DELETE", url)[0].status == 204
     assert request(server, "HEAD", url)[0].status == 404 and not upload_dir.exists()
 
@@ -196,3 +196,20 @@ def test_partial_upload_survives_restart_then_expires(tmp_path):
         assert list((tmp_path / "data" / "partial").iterdir()) == []
     finally:
         srv.stop()
+
+
+def test_creating_the_same_file_again_resumes_the_existing_upload(server):
+    sha = hashlib.sha256(b"y" * 500).hexdigest()
+    h = {"Upload-Length": "500", "Upload-Metadata": tus.encode_metadata(
+        {"bundle": "20261214T100000Z_rover01", "path": "speed.csv", "sha256": sha})}
+    resp, _ = request(server, "POST", "/files/", h)
+    url = resp.getheader("Location")
+    assert patch(server, url, 0, b"y" * 200)[0].status == 204
+    again, _ = request(server, "POST", "/files/", h)               # the vehicle lost the URL
+    assert again.status == 201 and again.getheader("Location") == url and again.getheader("Upload-Offset") == "200"
+    assert request(server, "POST", "/files/", h, vehicle="rover02")[0].getheader("Location") != url
+    other = dict(h, **{"Upload-Metadata": tus.encode_metadata(
+        {"bundle": "20261214T100000Z_rover01", "path": "speed.csv", "sha256": "1" * 64})})
+    assert request(server, "POST", "/files/", other)[0].getheader("Location") != url
+    bad = dict(h, **{"Upload-Metadata": tus.encode_metadata({"bundle": "b", "path": "p", "sha256": "xyz"})})
+    assert request(server, "POST", "/files/", bad)[0].status == 400

@@ -23,10 +23,12 @@ from test_upload_harness import (REPO, TOKENS, IngestProcess, files_under, free_
 
 
 class CorruptingProxy:
-    """Forwards 127.0.0.1:port to the server, flipping one body byte of the first PATCH over 1000 bytes."""
+    """Forwards 127.0.0.1:port to the server, flipping one body byte of the first request
+    starting with ``method`` whose body is over 1000 bytes."""
 
-    def __init__(self, upstream_port: int):
+    def __init__(self, upstream_port: int, method: bytes = b"PATCH "):
         self.upstream_port = upstream_port
+        self.method = method
         self.port = free_port()
         self.flipped = 0
         self.loop = asyncio.new_event_loop()
@@ -68,7 +70,7 @@ class CorruptingProxy:
                     start = len(seen)
                     seen += data
                     while not self.flipped:
-                        p = seen.find(b"PATCH ", search_from)
+                        p = seen.find(self.method, search_from)
                         h = seen.find(b"\r\n\r\n", p) if p >= 0 else -1
                         if h < 0:
                             break
@@ -94,18 +96,21 @@ class CorruptingProxy:
                 pass
 
 
-def test_corrupted_chunk_is_rejected_with_460_and_sent_again(tmp_path):
+@pytest.mark.parametrize("method,chunk", [(b"PATCH ", 64 * 1024), (b"POST /files/", 256 * 1024)],
+                         ids=["patch", "creation-with-upload"])
+def test_corrupted_chunk_is_rejected_with_460_and_sent_again(tmp_path, method, chunk):
     bundle = make_bundle(tmp_path, "rover01", total_mb=1.0, seed=4)
     tokens = write_tokens(tmp_path / "tokens.txt")
-    with IngestProcess(tmp_path / "data", tokens, None, "--no-worker") as srv, CorruptingProxy(srv.port) as proxy:
-        up = BundleUploader(bundle, f"http://127.0.0.1:{proxy.port}", TOKENS["rover01"], chunk_bytes=64 * 1024,
+    with (IngestProcess(tmp_path / "data", tokens, None, "--no-worker") as srv,
+          CorruptingProxy(srv.port, method) as proxy):
+        up = BundleUploader(bundle, f"http://127.0.0.1:{proxy.port}", TOKENS["rover01"], chunk_bytes=chunk,
                             backoff_base_s=0.05)
         assert up.upload().delivered
         assert proxy.flipped == 1
         assert up.stats.checksum_rejections == 1
         _, status = get_json(srv.url + "/status", TOKENS["rover01"])
         assert status["counters"]["checksum_mismatches"] == 1
-        assert 1000 < status["counters"]["bytes_discarded"] <= 64 * 1024
+        assert 1000 < status["counters"]["bytes_discarded"] <= chunk
     delivered = tmp_path / "data" / "bundles" / bundle.name
     assert check_bundle(delivered) == []
     for rel, e in json.loads((bundle / "manifest.json").read_text())["files"].items():

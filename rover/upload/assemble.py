@@ -1,17 +1,20 @@
 """Turning a vehicle's finished uploads into a visible bundle: verify, then one atomic rename.
 
 A bundle appears as ``DIR/bundles/<name>/`` only when its manifest has arrived and every
-file the manifest lists has arrived complete with the manifest's sha256. The files are
+file the manifest lists has arrived complete, been fsynced and hashed from the disk to the
+manifest's sha256. The files are
 hard-linked into a staging folder under ``DIR/partial/`` and the folder is renamed into
 place, so a reader never sees half a bundle and a crash at any step loses nothing.
 """
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import json
 import os
 import shutil
 import uuid
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -69,28 +72,43 @@ def parse_manifest(raw: bytes, max_bundle_bytes: int) -> dict[str, dict]:
     return files
 
 
-def _pick(uploads: list[UploadInfo], rel: str, sha: str) -> tuple[UploadInfo | None, bool]:
-    """The complete upload of ``rel`` with hash ``sha``; second value: a complete one with another hash exists."""
-    other = False
-    for u in uploads:
-        if u.path == rel and u.complete:
-            if u.sha256 == sha:
-                return u, False
-            other = True
-    return None, other
+def _pick(uploads: list[UploadInfo], rel: str, sha: str) -> UploadInfo | None:
+    """A complete upload of ``rel``, preferring one announced with hash ``sha``."""
+    done = [u for u in uploads if u.path == rel and u.complete]
+    done.sort(key=lambda u: (u.expected_sha256 != sha, -u.updated_s))
+    return done[0] if done else None
+
+
+def durable_hash(path: Path) -> str:
+    """fsync the file, then hash it as it now lies on the disk."""
+    with path.open("rb") as fh:
+        os.fsync(fh.fileno())
+        h = hashlib.sha256()
+        while b := fh.read(1 << 20):
+            h.update(b)
+    return h.hexdigest()
+
+
+def hash_all(paths: list[Path], workers: int = 4) -> list[str]:
+    # hashlib and fsync release the GIL: a few threads overlap disk and CPU
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(durable_hash, paths))
 
 
 def rehash_delivered(target: Path) -> dict[str, dict]:
     man = json.loads((target / MANIFEST).read_text())
-    return {rel: {"sha256": _hash_file(target / rel), "bytes": (target / rel).stat().st_size}
-            for rel in man["files"]}
+    rels = list(man["files"])
+    hashes = hash_all([target / rel for rel in rels])
+    return {rel: {"sha256": h, "bytes": (target / rel).stat().st_size} for rel, h in zip(rels, hashes)}
 
 
-def commit_bundle(store: PartialStore, vehicle: str, bundle: str, manifest_sha256: str,
-                  delivered_by: str | None) -> CommitResult:
+async def commit_bundle(store: PartialStore, vehicle: str, bundle: str, manifest_sha256: str,
+                        delivered_by: str | None) -> CommitResult:
     """Verify and publish ``bundle``; idempotent when the same bundle is already published.
 
-    ``delivered_by`` is the vehicle that published an existing ``bundles/<bundle>``, if any.
+    The sha256 the answer carries are computed here, from the fsynced files, so a
+    confirmation always describes what the server holds on its disk. ``delivered_by`` is
+    the vehicle that published an existing ``bundles/<bundle>``, if any.
     """
     target = store.bundles_dir / bundle
     if target.exists():
@@ -102,24 +120,34 @@ def commit_bundle(store: PartialStore, vehicle: str, bundle: str, manifest_sha25
             raise Refused(409, f"a different bundle named {bundle} was already delivered")
         for u in store.of_bundle(vehicle, bundle):      # a re-send after lost client state
             store.delete(u)
-        return CommitResult(bundle, vehicle, manifest_sha256, rehash_delivered(target), already_delivered=True)
+        files = await asyncio.to_thread(rehash_delivered, target)
+        return CommitResult(bundle, vehicle, manifest_sha256, files, already_delivered=True)
 
     uploads = store.of_bundle(vehicle, bundle)
-    man_up, _ = _pick(uploads, MANIFEST, manifest_sha256)
-    if man_up is None:
+    man_up = _pick(uploads, MANIFEST, manifest_sha256)
+    if man_up is None or _hash_file(store.data_path(man_up)) != manifest_sha256:
         raise Incomplete([MANIFEST], [])
     files = parse_manifest(store.data_path(man_up).read_bytes(), store.max_bundle_bytes)
-    chosen: dict[str, UploadInfo] = {MANIFEST: man_up}
-    missing, mismatched = [], []
+    chosen: dict[str, UploadInfo] = {}
+    missing = []
     for rel, entry in files.items():
-        up, other = _pick(uploads, rel, entry["sha256"])
+        up = _pick(uploads, rel, entry["sha256"])
         if up is None:
-            (mismatched if other else missing).append(rel)
+            missing.append(rel)
         else:
             chosen[rel] = up
-    if missing or mismatched:
-        raise Incomplete(missing, mismatched)
-
+    if missing:
+        raise Incomplete(missing, [])
+    rels = list(chosen)
+    hashes = await asyncio.to_thread(hash_all, [store.data_path(chosen[rel]) for rel in rels])
+    mismatched = [rel for rel, h in zip(rels, hashes) if h != files[rel]["sha256"]]
+    if mismatched:
+        for rel in mismatched:          # useless now; a re-send starts afresh
+            store.delete(chosen[rel])
+        raise Incomplete([], mismatched)
+    if store.bundles_dir.joinpath(bundle).exists() or any(u.id not in store.uploads for u in chosen.values()):
+        raise Refused(423, f"bundle {bundle} changed while it was verified; commit again")
+    chosen[MANIFEST] = man_up
     staging = store.root / f".commit-{uuid.uuid4().hex}"
     try:
         for rel, up in chosen.items():
@@ -129,16 +157,28 @@ def commit_bundle(store: PartialStore, vehicle: str, bundle: str, manifest_sha25
                 os.link(store.data_path(up), dst)
             except OSError:
                 shutil.copyfile(store.data_path(up), dst)   # filesystems without hard links
+        _fsync_tree(staging)
         os.rename(staging, target)
+        _fsync_dir(store.bundles_dir)     # the confirmation below lets the vehicle delete its copy
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
-    for u in uploads:
+    for u in store.of_bundle(vehicle, bundle):
         store.delete(u)
     store.note_bundle_bytes(sum(u.length for u in chosen.values()))
-    confirmed = {rel: {"sha256": up.sha256, "bytes": up.length} for rel, up in chosen.items() if rel != MANIFEST}
+    confirmed = {rel: {"sha256": h, "bytes": chosen[rel].length} for rel, h in zip(rels, hashes)}
     return CommitResult(bundle, vehicle, manifest_sha256, confirmed)
 
 
-def manifest_digest(raw: bytes) -> str:
-    return hashlib.sha256(raw).hexdigest()
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_tree(root: Path) -> None:
+    """Make the folder entries durable (file data was fsynced by durable_hash)."""
+    for dirpath, _, _ in os.walk(root):
+        _fsync_dir(Path(dirpath))

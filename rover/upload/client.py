@@ -13,6 +13,7 @@ import asyncio
 import hashlib
 import json
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urljoin, urlsplit
@@ -26,6 +27,7 @@ from rover.upload.state import FileState, UploadState, load_state, save_state, u
 from rover.upload.throttle import Backoff, RateLimiter
 
 PIECE_BYTES = 64 * 1024
+SAVE_PERIOD_S = 0.5
 
 
 class _Transient(Exception):
@@ -95,6 +97,8 @@ class BundleUploader:
         self.stats = UploadStats()
         self._bar = None
         self._offsets: dict[str, int] = {}
+        self._t_saved = -1e9
+        self._with_body = False
 
     # ---- public --------------------------------------------------------------
     def upload(self) -> UploadState:
@@ -109,27 +113,35 @@ class BundleUploader:
             return st
         if st is None or st.server != self.server_url or st.manifest_sha256 != man_sha or st.delivered:
             st = UploadState(server=self.server_url, manifest_sha256=man_sha, started_utc=utc_now())
+            # a first attempt sends small files with their creation (one request each); a resumed
+            # one creates without data, since the server may hold files whose URL was not saved
+            self._with_body = True
         order = sorted(files) + [MANIFEST]
         sizes = {rel: files[rel]["bytes"] for rel in files} | {MANIFEST: len(raw)}
+        hashes = {rel: str(files[rel].get("sha256", "")).lower() for rel in files} | {MANIFEST: man_sha}
         self.stats.bytes_total = sum(sizes.values())
         headers = {"Authorization": f"Bearer {self.token}", "Tus-Resumable": tus.TUS_VERSION}
         timeout = aiohttp.ClientTimeout(total=None, sock_connect=10, sock_read=self.sock_read_timeout_s)
         async with aiohttp.ClientSession(headers=headers, timeout=timeout) as http:
             self._open_bar()
             try:
-                if not st.files and not await self._retrying(self._commit, http, st, files, True):
-                    return st               # the server already holds this very bundle (state was lost)
+                if not st.files:
+                    if not await self._retrying(self._commit, http, st, files, True):
+                        return st           # the server already holds this very bundle (state was lost)
+                    self._save(st, force=True)      # from now on a later run knows it resumes
                 for _round in range(3):
                     for rel in order:
-                        await self._retrying(self._send_file, http, st, rel, sizes[rel])
+                        await self._retrying(self._send_file, http, st, rel, sizes[rel], hashes[rel])
                     missing = await self._retrying(self._commit, http, st, files)
                     if not missing:
                         return st
                     for rel in missing:            # expired on the server meanwhile: send again
                         st.files.pop(rel, None)
-                    save_state(self.bundle, st)
+                    self._save(st, force=True)
                 raise UploadError(f"{self.bundle.name}: server keeps reporting files missing: {', '.join(missing[:5])}")
             finally:
+                if not st.delivered and st.files:
+                    self._save(st, force=True)
                 if self._bar is not None:
                     self._bar.close()
 
@@ -141,6 +153,7 @@ class BundleUploader:
             except (_Transient, aiohttp.ClientError, asyncio.TimeoutError, ConnectionError) as e:
                 if isinstance(e, UploadError):
                     raise
+                self._with_body = False     # the server may hold what we just sent: ask first
                 if self.backoff.exhausted:
                     raise UploadError(f"{self.bundle.name}: giving up after {self.backoff.failures} "
                                       f"failed attempts in a row: {e}") from e
@@ -163,7 +176,8 @@ class BundleUploader:
             raise UploadError(f"{what}: server refused with {s}: {text}")
 
     # ---- one file ------------------------------------------------------------
-    async def _send_file(self, http: aiohttp.ClientSession, st: UploadState, rel: str, length: int) -> None:
+    async def _send_file(self, http: aiohttp.ClientSession, st: UploadState, rel: str, length: int,
+                         sha256: str) -> None:
         fs = st.files.get(rel)
         if fs is not None and fs.done:
             self._known(rel, length, first_look=True)
@@ -175,10 +189,19 @@ class BundleUploader:
             except _Gone:
                 fs = None
         if fs is None or not fs.url:
-            fs = FileState(url=await self._create(http, st, rel, length), bytes=length)
+            body = None
+            if self._with_body and length <= self.chunk_bytes:
+                with (self.bundle / rel).open("rb") as fh:
+                    body = fh.read(length)
+            url, offset = await self._create(http, rel, length, sha256, body)
+            fs = FileState(url=url, bytes=length)
             st.files[rel] = fs
-            save_state(self.bundle, st)          # the URL first: a crash now resumes with HEAD
-            offset = 0
+            self._save(st)
+            if body is not None:
+                self._known(rel, 0, first_look=True)
+                self.stats.bytes_acked += offset
+                if offset == length:
+                    self.backoff.reset()
         self._known(rel, offset, first_look=True)
         with (self.bundle / rel).open("rb") as fh:
             while offset < length:
@@ -188,7 +211,7 @@ class BundleUploader:
                     offset = await self._patch(http, fs.url, rel, offset, chunk)
                 except _Gone:
                     st.files.pop(rel, None)
-                    save_state(self.bundle, st)
+                    self._save(st)
                     raise _Transient(f"{rel}: upload vanished on the server")
                 except _ChecksumRejected:
                     self.stats.checksum_rejections += 1
@@ -198,7 +221,19 @@ class BundleUploader:
                 self._known(rel, offset)
                 self.backoff.reset()
         fs.done = True
-        save_state(self.bundle, st)
+        self._save(st)
+
+    def _save(self, st: UploadState, force: bool = False) -> None:
+        """Persist upload.json, at most every SAVE_PERIOD_S unless forced.
+
+        Rewriting it after every small file would cost O(files^2); a URL not yet saved when
+        the process dies is not lost work: creating the same file again (same path, length
+        and sha256) gets the existing upload and its offset back from the server.
+        """
+        now = time.monotonic()
+        if force or now - self._t_saved >= SAVE_PERIOD_S:
+            save_state(self.bundle, st)
+            self._t_saved = now
 
     def _known(self, rel: str, offset: int, first_look: bool = False) -> None:
         """Record that the server holds ``offset`` bytes of ``rel``; moves the progress bar."""
@@ -209,18 +244,35 @@ class BundleUploader:
         if self._bar is not None and delta > 0:
             self._bar.update(delta)
 
-    async def _create(self, http: aiohttp.ClientSession, st: UploadState, rel: str, length: int) -> str:
+    async def _create(self, http: aiohttp.ClientSession, rel: str, length: int, sha256: str,
+                      body: bytes | None = None) -> tuple[str, int]:
+        """URL of a new upload (or of the server's existing one for this very file) and its offset.
+
+        With ``body`` (the whole file), the data travels in the creation request itself.
+        """
         headers = {"Upload-Length": str(length), "Upload-Metadata": tus.encode_metadata(
-            {"bundle": self.bundle.name, "path": rel})}
-        async with http.post(urljoin(self.server_url, "files/"), headers=headers) as resp:
+            {"bundle": self.bundle.name, "path": rel, "sha256": sha256})}
+        data = None
+        if body:
+            headers |= {"Content-Type": tus.OFFSET_CONTENT_TYPE, "Upload-Checksum": tus.checksum_header(body),
+                        "Content-Length": str(len(body))}
+            data = self._paced(body)
+        async with http.post(urljoin(self.server_url, "files/"), headers=headers, data=data) as resp:
             text = await resp.text()
+            if resp.status == tus.STATUS_CHECKSUM_MISMATCH and resp.headers.get("Location"):
+                self.stats.checksum_rejections += 1          # created; the data goes again by PATCH
+                return urljoin(self.server_url, resp.headers["Location"]), 0
             if resp.status in (404, 410):
                 raise UploadError(f"{rel}: the server has no tus endpoint at {self.server_url}files/")
             self._check_status(resp, f"create {rel}", text)
             loc = resp.headers.get("Location")
             if resp.status != 201 or not loc:
                 raise UploadError(f"create {rel}: expected 201 with a Location, got {resp.status}")
-            return urljoin(self.server_url, loc)
+            try:
+                offset = tus.parse_nonneg_int(resp.headers.get("Upload-Offset", "0"), "Upload-Offset")
+            except ValueError as e:
+                raise UploadError(f"create {rel}: {e}") from e
+            return urljoin(self.server_url, loc), offset
 
     async def _head(self, http: aiohttp.ClientSession, url: str, rel: str) -> int:
         async with http.head(url) as resp:
@@ -258,7 +310,9 @@ class BundleUploader:
                       probe: bool = False) -> list[str]:
         """Ask the server to verify and publish; the files it still misses (empty = delivered)."""
         url = urljoin(self.server_url, f"bundles/{self.bundle.name}/commit")
-        async with http.post(url, json={"manifest_sha256": st.manifest_sha256}) as resp:
+        # the server fsyncs and hashes the whole bundle before it answers: allow for a big one
+        timeout = aiohttp.ClientTimeout(total=None, sock_connect=10, sock_read=max(600.0, self.sock_read_timeout_s))
+        async with http.post(url, json={"manifest_sha256": st.manifest_sha256}, timeout=timeout) as resp:
             text = await resp.text()
             if resp.status == 409:
                 body = _json_or_empty(text)
@@ -282,7 +336,7 @@ class BundleUploader:
         st.state = "delivered"
         st.delivered_utc = utc_now()
         st.confirmed = {rel: confirmed[rel]["sha256"] for rel in files}
-        save_state(self.bundle, st)
+        save_state(self.bundle, st, durable=True)
         return []
 
     # ---- progress ------------------------------------------------------------

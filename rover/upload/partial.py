@@ -2,9 +2,12 @@
 
 Each upload is a folder with ``data`` (the bytes acknowledged so far, possibly followed by
 the torn tail of a chunk that a crash interrupted) and ``info.json`` (owner, target bundle
-and path, declared length and the acknowledged offset). ``info.json`` is replaced atomically
-only after the data is fsynced, so a restart resumes exactly at the last acknowledged chunk
-and truncates any torn tail. Uploads untouched for the expiry time are removed.
+and path, declared length, expected sha256 and the acknowledged offset). ``info.json`` is
+replaced atomically after a chunk is written and verified, so a restarted server resumes
+exactly at the last acknowledged chunk and truncates any torn tail. Chunks are not fsynced
+one by one: the commit fsyncs and hashes every file before it confirms anything, and after a
+power loss an upload whose data fell short of its offset is dropped (the vehicle, which keeps
+its files until confirmed, sends it again). Uploads untouched for the expiry time are removed.
 """
 from __future__ import annotations
 
@@ -41,20 +44,21 @@ class UploadInfo:
     offset: int
     created_s: float
     updated_s: float
-    sha256: str | None = None          # of the whole file, computed once complete
+    expected_sha256: str = ""          # what the vehicle's manifest promises, if it said
 
     @property
     def complete(self) -> bool:
         return self.offset == self.length
 
 
-def write_json_atomic(path: Path, obj: object) -> None:
+def write_json_atomic(path: Path, obj: object, durable: bool = False) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     try:
         with tmp.open("w") as fh:
             json.dump(obj, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
+            if durable:
+                fh.flush()
+                os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
@@ -166,7 +170,16 @@ class PartialStore:
                                     f"{length} asked, {self.min_free_bytes} kept free")
 
     # ---- creation / termination ---------------------------------------------
-    def create(self, vehicle: str, bundle: str, path: str, length: int) -> UploadInfo:
+    def find(self, vehicle: str, bundle: str, path: str, length: int, expected_sha256: str) -> UploadInfo | None:
+        """An upload of the very same file that exists already (the vehicle lost its upload state)."""
+        if not expected_sha256:
+            return None
+        for u in self.of_bundle(vehicle, bundle):
+            if (u.path, u.length, u.expected_sha256) == (path, length, expected_sha256) and not self.is_expired(u):
+                return u
+        return None
+
+    def create(self, vehicle: str, bundle: str, path: str, length: int, expected_sha256: str = "") -> UploadInfo:
         if length > self.max_upload_bytes:
             raise Refused(413, f"upload of {length} bytes exceeds the limit of {self.max_upload_bytes}")
         in_bundle = sum(u.length for u in self.of_bundle(vehicle, bundle))
@@ -174,7 +187,7 @@ class PartialStore:
             raise Refused(413, f"bundle {bundle} would exceed the limit of {self.max_bundle_bytes} bytes")
         self._check_space(length)
         now = time.time()
-        info = UploadInfo(uuid.uuid4().hex, vehicle, bundle, path, length, 0, now, now)
+        info = UploadInfo(uuid.uuid4().hex, vehicle, bundle, path, length, 0, now, now, expected_sha256)
         staging = self.root / f".new-{info.id}"
         try:
             staging.mkdir()
@@ -186,9 +199,6 @@ class PartialStore:
             if e.errno in (errno.ENOSPC, errno.EDQUOT):
                 raise DiskFullError(f"server disk full while creating an upload: {e.strerror}") from e
             raise
-        if length == 0:
-            info.sha256 = hashlib.sha256().hexdigest()
-            self._save(info)
         self.uploads[info.id] = info
         return info
 
@@ -235,13 +245,9 @@ class PartialStore:
                 if expected_digest is not None and h.digest() != expected_digest:
                     self.checksum_mismatches += 1
                     raise Refused(460, "Upload-Checksum does not match the chunk: chunk discarded, send it again")
-                fh.flush()
-                os.fsync(fh.fileno())
             done = replace(info, offset=offset + written, updated_s=time.time())
-            if done.complete:
-                done.sha256 = await asyncio.to_thread(_hash_file, path)
             self._save(done)          # only a saved offset counts as acknowledged
-            info.offset, info.updated_s, info.sha256 = done.offset, done.updated_s, done.sha256
+            info.offset, info.updated_s = done.offset, done.updated_s
             ok = True
         except OSError as e:
             if e.errno in (errno.ENOSPC, errno.EDQUOT):

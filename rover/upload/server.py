@@ -4,7 +4,8 @@ Routes (all but OPTIONS need ``Authorization: Bearer <token>``; ``/files`` route
 ``Tus-Resumable: 1.0.0``):
 
 - ``OPTIONS /files/``: tus discovery (version, extensions, max size, checksum algorithm).
-- ``POST /files/``: create an upload; ``Upload-Metadata`` carries ``bundle`` and ``path``.
+- ``POST /files/``: create an upload; ``Upload-Metadata`` carries ``bundle``, ``path`` and
+  optionally ``sha256``; the same file created again gets the existing upload back.
 - ``HEAD|PATCH|DELETE /files/<id>``: offset, append one checksummed chunk, terminate.
 - ``POST /bundles/<name>/commit`` with ``{"manifest_sha256": hex}``: verify and publish;
   answers the sha256 of every manifest file as the server computed it.
@@ -160,11 +161,27 @@ class IngestServer:
             raise ProtocolError("Upload-Metadata must carry 'bundle' and 'path'")
         bundle = tus.check_bundle_name(meta["bundle"])
         path = tus.check_relative_path(meta["path"])
-        if (request.content_length or 0) > 0:
-            raise Refused(400, "creation-with-upload is not supported: send the data with PATCH")
-        info = self.store.create(request["vehicle"], bundle, path, length)
-        log.info("%s: created upload %s for %s/%s (%d bytes)", info.vehicle, info.id, bundle, path, length)
-        return web.Response(status=201, headers={"Location": f"/files/{info.id}", **self._upload_headers(info)})
+        expected = meta.get("sha256", "").lower()
+        if expected and (len(expected) != 64 or any(c not in "0123456789abcdef" for c in expected)):
+            raise ProtocolError("Upload-Metadata 'sha256' must be 64 hex digits")
+        with_body = (request.content_length or 0) > 0 or "chunked" in request.headers.get("Transfer-Encoding", "")
+        if with_body and request.content_type != tus.OFFSET_CONTENT_TYPE:
+            raise Refused(415, f"Content-Type must be {tus.OFFSET_CONTENT_TYPE} for creation-with-upload")
+        # the same file again (its creator lost the URL): resume that upload, do not start over
+        info = self.store.find(request["vehicle"], bundle, path, length, expected)
+        if info is None:
+            info = self.store.create(request["vehicle"], bundle, path, length, expected)
+            log.info("%s: created upload %s for %s/%s (%d bytes)", info.vehicle, info.id, bundle, path, length)
+        headers = {"Location": f"/files/{info.id}"}
+        if with_body and info.offset == 0:         # creation-with-upload; a body for an upload under way is ignored
+            try:
+                await self._append(request, info, 0)
+            except Refused as e:
+                if e.status != tus.STATUS_CHECKSUM_MISMATCH:
+                    raise
+                # created, but the data was bad: say where to send it again
+                return web.json_response({"error": str(e)}, status=e.status, headers={**headers, **self._upload_headers(info)})
+        return web.Response(status=201, headers={**headers, **self._upload_headers(info)})
 
     def _lookup(self, request: web.Request) -> UploadInfo:
         upload_id = request.match_info["id"]
@@ -180,6 +197,11 @@ class IngestServer:
         if request.content_type != tus.OFFSET_CONTENT_TYPE:
             raise Refused(415, f"Content-Type must be {tus.OFFSET_CONTENT_TYPE}")
         offset = tus.parse_nonneg_int(request.headers.get("Upload-Offset"), "Upload-Offset")
+        await self._append(request, info, offset)
+        return web.Response(status=204, headers=self._upload_headers(info))
+
+    async def _append(self, request: web.Request, info: UploadInfo, offset: int) -> None:
+        """Write the request body at ``offset`` (PATCH, or creation-with-upload)."""
         digest = tus.parse_checksum(request.headers["Upload-Checksum"]) if "Upload-Checksum" in request.headers else None
         if request.content_length is not None and offset + request.content_length > info.length:
             raise Refused(413, f"chunk runs past the declared Upload-Length {info.length}")
@@ -188,7 +210,6 @@ class IngestServer:
             raise Refused(423, "another PATCH of this upload is in progress")
         async with lock:
             await self.store.append(info, offset, self._body(request), digest)
-        return web.Response(status=204, headers=self._upload_headers(info))
 
     @staticmethod
     async def _body(request: web.Request) -> AsyncIterator[bytes]:
@@ -223,7 +244,7 @@ class IngestServer:
             for u in self.store.of_bundle(vehicle, bundle):
                 if self.store.lock(u).locked():
                     raise Refused(423, f"{u.path} is still being written")
-            result: CommitResult = commit_bundle(self.store, vehicle, bundle, manifest_sha,
+            result: CommitResult = await commit_bundle(self.store, vehicle, bundle, manifest_sha,
                                                  self.db.delivered_by(bundle))
             nbytes = sum(e["bytes"] for e in result.files.values())
             self.db.record_received(bundle, vehicle, len(result.files), nbytes, manifest_sha)

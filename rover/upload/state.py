@@ -58,11 +58,19 @@ def load_state(bundle: Path) -> UploadState | None:
     return st
 
 
-def save_state(bundle: Path, st: UploadState) -> None:
+def save_state(bundle: Path, st: UploadState, durable: bool = False) -> None:
+    """Replace upload.json atomically; ``durable`` also survives a power loss (the delivered state)."""
     p = Path(bundle) / STATE_FILE
     tmp = p.with_name(f".{STATE_FILE}.tmp")
     with tmp.open("w") as fh:
         json.dump(asdict(st), fh, indent=1)
-        fh.flush()
-        os.fsync(fh.fileno())
+        if durable:
+            fh.flush()
+            os.fsync(fh.fileno())
     os.replace(tmp, p)
+    if durable:
+        fd = os.open(p.parent, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)

@@ -14,7 +14,7 @@ import re
 from rover.errors import ProtocolError
 
 TUS_VERSION = "1.0.0"
-TUS_EXTENSIONS = "creation,checksum,termination,expiration"
+TUS_EXTENSIONS = "creation,creation-with-upload,checksum,termination,expiration"
 CHECKSUM_ALGORITHM = "sha256"
 OFFSET_CONTENT_TYPE = "application/offset+octet-stream"
 # The checksum extension's status for a chunk whose digest does not match its body.

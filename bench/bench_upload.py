@@ -1,0 +1,210 @@
+"""Upload benchmark: loopback tus upload vs a plain local copy of the same bundle, and resume overhead.
+
+    .venv/bin/python -m bench.bench_upload [--frames real|large] [--mb 40] [--repeats 3] [--chunk-mb 4]
+
+The bundle is built from the CrackForest photos in ../shared/data/cfd/images (real 480x320
+JPEGs, about 32 KB each, cycled) or, with ``--frames large``, from 640x480 noise JPEGs of
+about 270 KB (a stand-in for full-resolution frames). The server is ``rover-ingest`` as a
+subprocess on 127.0.0.1 (no worker), the client the library's BundleUploader, no bandwidth
+limit. Baselines in the same run: ``shutil.copytree`` of the bundle, and the same copy with an
+fsync per file (the server fsyncs every acknowledged chunk).
+
+Resume overhead: the upload is interrupted once (a) by SIGKILL of the server at half the bytes,
+restarted at once, and (b) by SIGKILL of the client (``rover-upload`` subprocess) at half
+the bytes, then run again; reported are the bytes sent again and the wall time beyond an
+uninterrupted upload.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import platform
+import shutil
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from rover.bundle import write_manifest
+from rover.upload.client import BundleUploader
+from vision.camera_model import CameraModel
+
+REPO = Path(__file__).resolve().parents[1]
+CFD = REPO.parent / "shared" / "data" / "cfd" / "images"
+TOKEN = "bench-token-0123456789abcdef"
+
+
+def build_bundle(parent: Path, kind: str, mb: float) -> Path:
+    root = parent / "20261214T060000Z_rover01"
+    (root / "frames").mkdir(parents=True)
+    if kind == "real":
+        photos = [p.read_bytes() for p in sorted(CFD.glob("*.jpg"))]
+        if not photos:
+            raise SystemExit(f"no photos in {CFD}; use --frames large")
+        frame = lambda i: photos[i % len(photos)]                     # noqa: E731
+    else:
+        rng = np.random.default_rng(0)
+        tiles = [cv2.imencode(".jpg", rng.integers(0, 256, (480, 640, 3), dtype=np.uint8),
+                              [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes() for _ in range(8)]
+        frame = lambda i: tiles[i % len(tiles)]                       # noqa: E731
+    rows, size, i = [], 0, 0
+    while size < mb * (1 << 20):
+        data = frame(i)
+        (root / f"frames/{i:06d}.jpg").write_bytes(data)
+        rows.append((i, 10**9 + i * 10**8, f"frames/{i:06d}.jpg"))
+        size += len(data)
+        i += 1
+    with (root / "frames.csv").open("w", newline="") as fh:
+        csv.writer(fh).writerows([("index", "t_ns", "file"), *rows])
+    with (root / "speed.csv").open("w", newline="") as fh:
+        csv.writer(fh).writerows([("t_ns", "speed_mps", "distance_m"), *((t, 0.5, 0.05 * k) for k, (_, t, _) in enumerate(rows))])
+    CameraModel.default(640, 480).save(root / "camera.yaml")
+    write_manifest(root, {"vehicle": "rover01"})
+    return root
+
+
+def bundle_bytes(root: Path) -> int:
+    return sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
+
+
+class Server:
+    def __init__(self, data: Path, tokens: Path):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            self.port = s.getsockname()[1]
+        self.data, self.tokens, self.proc = data, tokens, None
+        self.url = f"http://127.0.0.1:{self.port}"
+
+    def start(self) -> "Server":
+        self.proc = subprocess.Popen([sys.executable, "-m", "tools.ingest", "--data", str(self.data), "--port",
+                                      str(self.port), "--tokens", str(self.tokens), "--no-worker", "--min-free-mb", "0"],
+                                     cwd=REPO, stdout=subprocess.PIPE, text=True)
+        if "listening" not in self.proc.stdout.readline():
+            raise SystemExit("rover-ingest did not start")
+        return self
+
+    def kill(self) -> None:
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait()
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        self.proc.wait()
+
+
+def stored_bytes(data: Path) -> int:
+    """Bytes the server holds (partial uploads and bundles); files may vanish while we look."""
+    total = 0
+    for dirpath, _, files in os.walk(data):
+        for f in files:
+            try:
+                total += os.stat(os.path.join(dirpath, f)).st_size
+            except FileNotFoundError:
+                pass
+    return total
+
+
+def timed_copy(src: Path, dst: Path, fsync: bool) -> float:
+    t0 = time.perf_counter()
+    shutil.copytree(src, dst)
+    if fsync:
+        for p in dst.rglob("*"):
+            if p.is_file():
+                fd = os.open(p, os.O_RDONLY)
+                os.fsync(fd)
+                os.close(fd)
+    return time.perf_counter() - t0
+
+
+def timed_upload(bundle: Path, work: Path, chunk: int, interrupt: str | None = None) -> tuple[float, int, int]:
+    """Seconds to delivery, bytes sent, bytes already on the server at (re)start."""
+    tokens = work / "tokens.txt"
+    tokens.write_text(f"rover01 {TOKEN}\n")
+    (bundle / "upload.json").unlink(missing_ok=True)
+    srv = Server(work / "data", tokens).start()
+    try:
+        total = bundle_bytes(bundle)
+        if interrupt == "client":
+            tok = work / "token"
+            tok.write_text(TOKEN)
+            argv = [sys.executable, "-m", "tools.upload", str(bundle), "--to", srv.url, "--token-file", str(tok),
+                    "--quiet", "--chunk-mb", str(chunk / (1 << 20))]
+            t0 = time.perf_counter()
+            first = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, text=True)
+            while stored_bytes(work / "data") < total / 2 and first.poll() is None:
+                time.sleep(0.002)
+            if first.poll() is not None:
+                raise SystemExit("the client finished before it could be interrupted: use a larger --mb")
+            first.send_signal(signal.SIGKILL)
+            first.wait()
+            out = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, check=True).stdout
+            dt = time.perf_counter() - t0
+            stats = dict(kv.split("=") for kv in out.split(";")[1].split() if "=" in kv)
+            return dt, int(stats["sent_bytes"]), int(stats["already_on_server"])
+        up = BundleUploader(bundle, srv.url, TOKEN, chunk_bytes=chunk, backoff_base_s=0.05, backoff_max_s=0.5,
+                            max_failures=30)
+        if interrupt == "server":
+            def killer():
+                while up.stats.bytes_sent < total / 2:
+                    time.sleep(0.002)
+                srv.kill()
+                srv.start()
+            th = threading.Thread(target=killer)
+            th.start()
+        t0 = time.perf_counter()
+        up.upload()
+        dt = time.perf_counter() - t0
+        if interrupt == "server":
+            th.join()
+        return dt, up.stats.bytes_sent, up.stats.bytes_already_on_server
+    finally:
+        srv.stop()
+        shutil.rmtree(work / "data", ignore_errors=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--frames", choices=("real", "large"), default="real")
+    ap.add_argument("--mb", type=float, default=40.0)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--chunk-mb", type=float, default=4.0)
+    args = ap.parse_args()
+    chunk = int(args.chunk_mb * (1 << 20))
+    with tempfile.TemporaryDirectory(prefix="bench_upload_") as tmp:
+        tmp = Path(tmp)
+        bundle = build_bundle(tmp / "runs", args.frames, args.mb)
+        total = bundle_bytes(bundle)
+        nfiles = sum(1 for p in bundle.rglob("*") if p.is_file())
+        print(f"# {platform.machine()} Python {platform.python_version()}, load {os.getloadavg()[0]:.1f}; "
+              f"bundle {nfiles} files, {total / 1e6:.1f} MB ({args.frames} frames), chunk {args.chunk_mb} MiB")
+        copy_s, copy_sync_s, up_s = [], [], []
+        for r in range(args.repeats):
+            copy_s.append(timed_copy(bundle, tmp / f"copy{r}", False))
+            copy_sync_s.append(timed_copy(bundle, tmp / f"copysync{r}", True))
+            shutil.rmtree(tmp / f"copy{r}")
+            shutil.rmtree(tmp / f"copysync{r}")
+            up_s.append(timed_upload(bundle, tmp, chunk)[0])
+        c, cs, u = (statistics.median(x) for x in (copy_s, copy_sync_s, up_s))
+        mbps = lambda s: total / s / 1e6                                     # noqa: E731
+        print(f"copytree          {c * 1e3:8.1f} ms  {mbps(c):7.1f} MB/s")
+        print(f"copytree + fsync  {cs * 1e3:8.1f} ms  {mbps(cs):7.1f} MB/s")
+        print(f"tus upload        {u * 1e3:8.1f} ms  {mbps(u):7.1f} MB/s  "
+              f"= {c / u:.3f} x copytree, {cs / u:.3f} x copy+fsync")
+        for mode in ("server", "client"):
+            dt, sent, held = timed_upload(bundle, tmp, chunk, interrupt=mode)
+            resent = sent - (total - held)
+            print(f"{mode} killed at 50%: {dt * 1e3:8.1f} ms ({(dt - u) * 1e3:+.0f} ms vs uninterrupted), "
+                  f"bytes sent again {resent} (chunk {chunk}), already on server at resume {held}")
+
+
+if __name__ == "__main__":
+    main()
