@@ -140,6 +140,10 @@ def test_crashed_bundle_corrupt_strip_and_missing_folder(tmp_path):
     (b / "frames.csv").unlink()                                    # partial: core file gone
     res = H.run_hfr(b, OPTS, say=lambda m: None)
     assert any("partial bundle" in n for n in res.notes) and len(res.cracks) == 1
+    (b / "strip" / "tiles" / "u+0001_v+0000.png").write_bytes(b"torn")   # a tile of a killed writer
+    res = H.run_hfr(b, OPTS, say=lambda m: None)
+    assert any("strip tile (1, 0) skipped" in n for n in res.notes)
+    assert not (b / "hfr" / "tiles" / "u+0001_v+0000.png").exists() and (b / "hfr" / "tiles" / "u+0000_v+0000.png").exists()
     (b / "strip" / "strip.json").write_text("{broken")
     res = H.run_hfr(b, OPTS, say=lambda m: None)
     assert res.cracks == [] and any("unreadable strip description" in n for n in res.notes)

@@ -22,7 +22,7 @@ import numpy as np
 
 from rover.errors import BundleError, ModelError, RoverError
 from vision import metrics as M
-from vision.hfr.bundle_seeds import DetectionSeeds, DetectorSeeds, NoSeeds, SeedSource
+from vision.hfr.bundle_seeds import DetectionSeeds, DetectorSeeds, InstanceDetectorSeeds, NoSeeds, SeedSource
 from vision.hfr.crack_index import Crack, CrackIndex
 from vision.hfr.refine import HfrConfig, load_hfr_config, refine
 from vision.refine_variants import VARIANT_PLAN
@@ -89,6 +89,13 @@ def _seed_source(bundle: Path, variant: str, cfg: HfrConfig, say, notes: list[st
     elif seed_name == "yolo":
         notes.append(f"{det_path}: missing; detecting afresh on the strip")
     try:
+        if detector is None and seed_name == "yolo":
+            from tools.eval import DEFAULT_MODEL
+            from vision.tiling import TiledDetector
+            from vision.yolo_seg import YoloSegModel
+            model = YoloSegModel(DEFAULT_MODEL, confidence=cfg.seeds.min_confidence, threads=1)
+            return InstanceDetectorSeeds(TiledDetector(model), f"yolo ({DEFAULT_MODEL.name}) run afresh by rover-hfr",
+                                         cfg.seeds)
         if detector is not None:
             fn = detector(seed_name)
         else:
@@ -145,27 +152,39 @@ def run_hfr(bundle: str | Path, opts: HfrOptions | None = None, cfg: HfrConfig |
             pattern = "u{tu:+05d}_v{tv:+05d}.png"
             T, ov = store.tile_px, opts.overlap_px
             bar = _progress(len(keys), opts.progress)
-            for tu, tv in keys:
-                wu0, wv0 = tu * T - ov, tv * T - ov
-                bgr, valid = store.read_region(wu0, wv0, (tu + 1) * T + ov, (tv + 1) * T + ov)
-                if valid.any() and not valid.all():
-                    # no-data pixels are black: a dark "crack" to any detector; make them plain road
-                    bgr[~valid] = np.median(bgr[valid], axis=0).astype(np.uint8)
-                seed, conf = source(wu0, wv0, bgr, valid)
-                if stages and seed.any():
-                    mask = refine(bgr, seed, cfg, stages).mask & valid
-                else:
-                    mask = seed & valid
-                core = (ov, ov + T, ov, ov + T)
-                index.add_tile((tu, tv), wu0, wv0, mask, core, conf)
-                core_mask = mask[ov:ov + T, ov:ov + T]
-                if not cv2.imwrite(str(work / "tiles" / _tile_name(pattern, tu, tv)), core_mask.astype(np.uint8) * 255):
-                    raise BundleError(f"{work / 'tiles'}: cannot write mask tile")
-                _paint_preview(preview, bgr[ov:ov + T, ov:ov + T], valid[ov:ov + T, ov:ov + T], core_mask,
-                               tu * T - origin[0], tv * T - origin[1], scale)
-                n_tiles += 1
-                bar.update(1)
-            bar.close()
+            try:
+                for tu, tv in keys:
+                    wu0, wv0 = tu * T - ov, tv * T - ov
+                    try:
+                        bgr, valid = store.read_region(wu0, wv0, (tu + 1) * T + ov, (tv + 1) * T + ov)
+                    except BundleError as e:
+                        # a torn tile of a crashed run: skip it, keep the rest
+                        notes.append(f"strip tile ({tu}, {tv}) skipped: {e}")
+                        say(notes[-1])
+                        bar.update(1)
+                        continue
+                    if valid.any() and not valid.all():
+                        # no-data pixels are black: a dark "crack" to any detector; make them plain road
+                        bgr[~valid] = np.median(bgr[valid], axis=0).astype(np.uint8)
+                    seed, conf = source(wu0, wv0, bgr, valid)
+                    if stages and seed.any():
+                        mask = refine(bgr, seed, cfg, stages).mask & valid
+                    else:
+                        mask = seed & valid
+                    core = (ov, ov + T, ov, ov + T)
+                    index.add_tile((tu, tv), wu0, wv0, mask, core, conf)
+                    core_mask = mask[ov:ov + T, ov:ov + T]
+                    if not cv2.imwrite(str(work / "tiles" / _tile_name(pattern, tu, tv)), core_mask.astype(np.uint8) * 255):
+                        raise BundleError(f"{work / 'tiles'}: cannot write mask tile")
+                    _paint_preview(preview, bgr[ov:ov + T, ov:ov + T], valid[ov:ov + T, ov:ov + T], core_mask,
+                                   tu * T - origin[0], tv * T - origin[1], scale)
+                    n_tiles += 1
+                    bar.update(1)
+            finally:
+                bar.close()
+                close = getattr(source, "close", None)
+                if callable(close):
+                    close()
     cracks = index.finish()
     summary = M.summarize([c.measure() for c in cracks])
     seconds = time.perf_counter() - t0

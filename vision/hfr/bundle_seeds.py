@@ -131,6 +131,29 @@ class DetectorSeeds:
         return seed & valid, conf
 
 
+@dataclass
+class InstanceDetectorSeeds:
+    """Seeds from a detector returning instances (``box``, ``mask``, ``confidence``), e.g.
+    ``vision.tiling.TiledDetector``: the confidences weigh the aggregation."""
+    detector: object
+    description: str
+    params: SeedParams = field(default_factory=SeedParams)
+
+    def __call__(self, u0, v0, bgr, valid):
+        if not valid.any():
+            z = np.zeros(valid.shape, bool)
+            return z, z.astype(np.float32)
+        found = self.detector.detect(bgr, valid)
+        inst = [Instance(i.box[0], i.box[1], i.mask, i.confidence) for i in found]
+        seed, conf = merge_instances(inst, valid.shape, self.params)
+        return seed & valid, conf
+
+    def close(self) -> None:
+        close = getattr(self.detector, "close", None)
+        if callable(close):
+            close()
+
+
 class NoSeeds:
     description = "none"
 
