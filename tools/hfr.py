@@ -156,7 +156,7 @@ def run_hfr(bundle: str | Path, opts: HfrOptions | None = None, cfg: HfrConfig |
                 for tu, tv in keys:
                     wu0, wv0 = tu * T - ov, tv * T - ov
                     try:
-                        bgr, valid = store.read_region(wu0, wv0, (tu + 1) * T + ov, (tv + 1) * T + ov)
+                        bgr, valid = _read_window(store, tu, tv, ov, notes)
                     except BundleError as e:
                         # a torn tile of a crashed run: skip it, keep the rest
                         notes.append(f"strip tile ({tu}, {tv}) skipped: {e}")
@@ -207,6 +207,17 @@ def run_hfr(bundle: str | Path, opts: HfrOptions | None = None, cfg: HfrConfig |
     work.rename(final)
     shutil.rmtree(old, ignore_errors=True)
     return HfrResult(final, cracks, summary, notes, n_tiles, seconds)
+
+
+def _read_window(store, tu: int, tv: int, ov: int, notes: list[str]):
+    """Tile (tu, tv) grown by ``ov``; if a neighbour is unreadable, the tile alone, zero-padded."""
+    T = store.tile_px
+    try:
+        return store.read_region(tu * T - ov, tv * T - ov, (tu + 1) * T + ov, (tv + 1) * T + ov)
+    except BundleError:
+        bgr, valid = store.read_region(tu * T, tv * T, (tu + 1) * T, (tv + 1) * T)
+        notes.append(f"strip tile ({tu}, {tv}) refined without overlap (a neighbouring tile is unreadable)")
+        return (np.pad(bgr, ((ov, ov), (ov, ov), (0, 0))), np.pad(valid, ov))
 
 
 def _progress(total: int, enabled: bool):
