@@ -135,3 +135,21 @@ def test_torn_last_truth_line_is_skipped(tmp_path, bundle):
     text = (bundle / "sim" / "frames.csv").read_text()
     (d / "frames.csv").write_text(text + "99,123,0.5")
     assert len(load_truth(d).frames) == len(text.splitlines()) - 1
+
+
+def test_truth_export_failure_is_reported_not_lost(tmp_path):
+    from drivers.camera_sim import SimCamera
+    from drivers.sim.offline import VirtualClock
+    from drivers.sim.vehicle import SimVehicle
+    cfg = load_config(None, {**OVER, "sim": {**OVER["sim"], "truth_dir": str(tmp_path / "truth")}})
+    clock = VirtualClock()
+    vehicle = SimVehicle(cfg.sim.motor, clock=clock)
+    cam = SimCamera(cfg, vehicle, clock=clock, pace=False)
+    cam.start()
+    cam.capture(1.0)
+    (tmp_path / "truth" / "road").rmdir()                 # the export folder vanishes mid-run
+    (tmp_path / "truth" / "road").write_text("not a folder")
+    with pytest.raises(BundleError, match="ground truth"):
+        cam.close()
+    lines = (tmp_path / "truth" / "frames.csv").read_text().splitlines()
+    assert len(lines) == 2                                 # the pose log written so far is kept

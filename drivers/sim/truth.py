@@ -57,7 +57,7 @@ class TruthWriter:
         self._x_max = -math.inf
         self._written: dict[int, dict] = {}
         self._queued: set[int] = set()
-        self._q: queue.Queue[int | None] = queue.Queue(maxsize=8)
+        self._q: queue.Queue[int] = queue.Queue(maxsize=8)
         self._stop = threading.Event()
         self._error: BaseException | None = None
         self._worker = threading.Thread(target=self._run, name="sim-truth-tiles", daemon=True)
@@ -79,13 +79,26 @@ class TruthWriter:
         for i in range(self._tile_of(self._x_min + self._see_lo), done_below):
             if i not in self._queued:
                 self._queued.add(i)
-                self._q.put(i)          # bounded: waits if the writer falls far behind
+                self._enqueue(i)
+
+    def _enqueue(self, i: int) -> None:
+        # bounded: waits while the writer is behind, but never on a writer that died
+        while True:
+            if self._error is not None:
+                raise BundleError(f"{self.dir}: writing the road ground truth failed: {self._error}") from self._error
+            try:
+                self._q.put(i, timeout=0.2)
+                return
+            except queue.Full:
+                continue
 
     def _run(self) -> None:
-        while True:
-            i = self._q.get()
-            if i is None:
-                return
+        # runs until close() sets the stop event and every queued tile is written
+        while not (self._stop.is_set() and self._q.empty()):
+            try:
+                i = self._q.get(timeout=0.1)
+            except queue.Empty:
+                continue
             try:
                 self._write_tile(i)
             except BaseException as e:   # reported by close(), never lost
@@ -99,8 +112,14 @@ class TruthWriter:
         x1 = min(x0 + self.tile_cols * r.r_m, r.x_start_m + r.n_sections * r.section_cols * r.r_m)
         tex, mask = r.texture(x0 + 0.25 * r.r_m, x1 - 0.25 * r.r_m)
         tname, mname = f"road/tex_{i:04d}.jpg", f"road/mask_{i:04d}.png"
-        cv2.imwrite(str(self.dir / tname), tex, [cv2.IMWRITE_JPEG_QUALITY, 95])
-        cv2.imwrite(str(self.dir / mname), mask.astype(np.uint8) * 255)
+        for name, img, params in ((tname, tex, [cv2.IMWRITE_JPEG_QUALITY, 95]),
+                                  (mname, mask.astype(np.uint8) * 255, [])):
+            ok, buf = cv2.imencode(Path(name).suffix, img, params)
+            if not ok:
+                raise BundleError(f"{self.dir / name}: image encoding failed")
+            tmp = self.dir / (name + ".tmp")
+            tmp.write_bytes(buf.tobytes())
+            tmp.replace(self.dir / name)
         self._written[i] = {"index": i, "col0": col0, "cols": int(tex.shape[1]), "x0_m": round(x0, 9),
                             "x1_m": round(x0 + tex.shape[1] * r.r_m, 9), "texture": tname, "mask": mname}
 
@@ -112,8 +131,11 @@ class TruthWriter:
             for i in range(self._tile_of(self._x_min + self._see_lo), self._tile_of(self._x_max + self._see_hi) + 1):
                 if i not in self._queued and i * self.tile_cols < self.road.n_sections * self.road.section_cols:
                     self._queued.add(i)
-                    self._q.put(i)
-        self._q.put(None)
+                    try:
+                        self._enqueue(i)
+                    except BundleError:
+                        break               # reported below, after the worker has stopped
+        self._stop.set()
         self._worker.join()
         if self._error is not None:
             raise BundleError(f"{self.dir}: writing the road ground truth failed: {self._error}") from self._error
