@@ -1,0 +1,98 @@
+"""YOLOv8-seg inference with the shipped ONNX model on real CrackForest photos."""
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from rover.errors import ModelError, VisionError
+from vision.yolo_seg import Instance, YoloSegModel, instances_to_mask, nms
+
+ROOT = Path(__file__).resolve().parent.parent
+MODEL = ROOT / "models" / "crack-yolov8n-seg.onnx"
+DATA = Path(__file__).parent / "data" / "cfd"
+
+
+@pytest.fixture(scope="module")
+def model():
+    with YoloSegModel(MODEL, confidence=0.3) as m:
+        yield m
+
+
+def test_input_size_read_from_model(model):
+    assert model.input_size == (480, 480)
+    assert model.num_classes == 1
+    assert (model.proto_w, model.proto_h) == (120, 120)
+
+
+def test_instances_lie_inside_padded_boxes_on_real_photo(model):
+    img = cv2.imread(str(DATA / "images" / "013.jpg"))
+    instances = model.predict(img)
+    assert instances, "the shipped model finds no crack on a cracked validation photo"
+    for inst in instances:
+        x0, y0, x1, y1 = inst.box
+        assert 0 <= x0 < x1 <= img.shape[1] and 0 <= y0 < y1 <= img.shape[0]
+        assert inst.mask.shape == (y1 - y0, x1 - x0) and inst.mask.dtype == bool
+        assert 0.3 <= inst.confidence <= 1.0
+    confs = [i.confidence for i in instances]
+    assert confs == sorted(confs, reverse=True)
+
+
+def test_masks_follow_the_crack(model):
+    """Predicted pixels lie mostly near labelled crack pixels (2-px tolerance precision)."""
+    near, total = 0, 0
+    for img_path in sorted((DATA / "images").glob("*.jpg")):
+        img = cv2.imread(str(img_path))
+        truth = cv2.imread(str(DATA / "masks" / f"{img_path.stem}.png"), 0) > 127
+        pred = instances_to_mask(model.predict(img), img.shape[:2]) > 0
+        grown = cv2.dilate(truth.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        near += int((pred & grown).sum())
+        total += int(pred.sum())
+    assert total > 0 and near / total > 0.5
+
+
+def test_any_image_size_is_unletterboxed_to_the_input(model):
+    img = cv2.imread(str(DATA / "images" / "025.jpg"))
+    big = cv2.resize(img, (720, 480))
+    small_pred = instances_to_mask(model.predict(img), img.shape[:2])
+    big_pred = instances_to_mask(model.predict(big), big.shape[:2])
+    assert big_pred.shape == (480, 720)
+    back = cv2.resize(big_pred, (480, 320), interpolation=cv2.INTER_NEAREST) > 0
+    a, b = back, small_pred > 0
+    assert (a & b).sum() / max((a | b).sum(), 1) > 0.3  # same cracks found at both scales
+
+
+def test_nms_suppresses_overlaps():
+    boxes = np.array([[0, 0, 10, 10], [1, 1, 11, 11], [20, 20, 30, 30]], float)
+    keep = nms(boxes, np.array([0.9, 0.8, 0.7]), 0.5)
+    assert keep.tolist() == [0, 2]
+
+
+def test_instances_to_mask_paints_boxes():
+    inst = Instance((2, 3, 5, 6), np.array([[1, 0, 1], [0, 1, 0], [1, 1, 1]], bool), 0.9)
+    out = instances_to_mask([inst], (8, 8))
+    assert out[3, 2] == 255 and out[3, 3] == 0 and out.sum() == 255 * 6
+
+
+def test_missing_model_is_model_error(tmp_path):
+    with pytest.raises(ModelError, match="does not exist"):
+        YoloSegModel(tmp_path / "nope.onnx")
+
+
+def test_garbage_model_is_model_error(tmp_path):
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"this is not a protobuf" * 10)
+    with pytest.raises(ModelError, match="unreadable"):
+        YoloSegModel(bad)
+
+
+def test_incompatible_model_is_model_error():
+    with pytest.raises(ModelError, match="YOLOv8-seg"):
+        YoloSegModel(Path(__file__).parent / "data" / "models" / "identity-not-yolo.onnx")
+
+
+def test_bad_image_is_vision_error(model):
+    with pytest.raises(VisionError):
+        model.predict(np.zeros((32, 32), np.uint8))
+    with pytest.raises(VisionError):
+        model.predict(np.zeros((32, 32, 3), np.float32))
