@@ -118,8 +118,7 @@ async def commit_bundle(store: PartialStore, vehicle: str, bundle: str, manifest
             same = False
         if not same or (delivered_by is not None and delivered_by != vehicle):
             raise Refused(409, f"a different bundle named {bundle} was already delivered")
-        for u in store.of_bundle(vehicle, bundle):      # a re-send after lost client state
-            store.delete(u)
+        store.delete_many_later(store.of_bundle(vehicle, bundle))     # a re-send after lost client state
         files = await asyncio.to_thread(rehash_delivered, target)
         return CommitResult(bundle, vehicle, manifest_sha256, files, already_delivered=True)
 
@@ -163,8 +162,7 @@ async def commit_bundle(store: PartialStore, vehicle: str, bundle: str, manifest
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
-    for u in store.of_bundle(vehicle, bundle):
-        store.delete(u)
+    store.delete_many_later(store.of_bundle(vehicle, bundle))
     store.note_bundle_bytes(sum(u.length for u in chosen.values()))
     confirmed = {rel: {"sha256": h, "bytes": chosen[rel].length} for rel, h in zip(rels, hashes)}
     return CommitResult(bundle, vehicle, manifest_sha256, confirmed)

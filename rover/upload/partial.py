@@ -73,6 +73,11 @@ def _hash_file(path: Path) -> str:
     return h.hexdigest()
 
 
+def _remove_trees(paths: list[Path]) -> None:
+    for p in paths:
+        shutil.rmtree(p, ignore_errors=True)
+
+
 def tree_bytes(root: Path) -> int:
     total = 0
     for dirpath, _, files in os.walk(root):
@@ -206,6 +211,26 @@ class PartialStore:
         self.uploads.pop(info.id, None)
         self.locks.pop(info.id, None)
         shutil.rmtree(self.root / info.id, ignore_errors=True)
+
+    def delete_many_later(self, infos: list[UploadInfo]) -> None:
+        """Forget ``infos`` now; remove their folders in a worker thread (a commit does not wait on it).
+
+        The folders are renamed to dot-names first, which start-up removes should the
+        process die before the thread is done.
+        """
+        doomed = []
+        for info in infos:
+            self.uploads.pop(info.id, None)
+            self.locks.pop(info.id, None)
+            src = self.root / info.id
+            dst = self.root / f".gone-{info.id}"
+            try:
+                os.rename(src, dst)
+                doomed.append(dst)
+            except OSError:
+                doomed.append(src)
+        if doomed:
+            asyncio.get_running_loop().run_in_executor(None, _remove_trees, doomed)
 
     def expire(self) -> int:
         gone = [u for u in self.uploads.values() if self.is_expired(u)]
