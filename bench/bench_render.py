@@ -8,13 +8,15 @@ Measured in the same run:
 * ours: ``GroundRenderer.render`` (homography map, fixed-point maps, 3-level pyramid blend,
   motion blur) and the full ``SimCamera.capture`` (plus vibration, exposure, noise);
 * section generation and window rebuild costs (amortised over the frames that use them);
-* peak RSS after driving ``--distance`` m on a virtual clock against after the first 10 m.
+* peak RSS after driving ``--distance`` m on a virtual clock against after the first 10 m;
+* ``render_bundle`` throughput over ``--offline-m`` m (frames, JPEG writes, ground truth).
 """
 from __future__ import annotations
 
 import argparse
 import resource
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -24,7 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drivers.camera_sim import SimCamera                     # noqa: E402
-from drivers.sim.offline import VirtualClock                 # noqa: E402
+from drivers.sim.offline import VirtualClock, render_bundle  # noqa: E402
 from drivers.sim.render import CameraPose, GroundRenderer    # noqa: E402
 from drivers.sim.road import VirtualRoad                     # noqa: E402
 from drivers.sim.vehicle import SimVehicle                   # noqa: E402
@@ -59,6 +61,7 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--distance", type=float, default=30.0)
+    ap.add_argument("--offline-m", type=float, default=5.0)
     args = ap.parse_args()
     cv2.setNumThreads(1)                                      # "on one core"
     cfg = load_config(None, {"sim": {"road": {"length_m": args.distance + 5}}})
@@ -111,6 +114,13 @@ def main() -> int:
     print(f"render window rebuild (concat + blur + pyramid):    {t_window:7.1f} ms (once per metre)")
     print(f"JPEG encode q92 (for reference):                    {t_jpeg:7.2f} ms/frame")
     print(f"peak RSS after 10 m: {rss10:.0f} MB, after {args.distance:.0f} m: {rss_end:.0f} MB")
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        b = render_bundle(cfg, Path(tmp) / "b", args.offline_m)
+        dt = time.perf_counter() - t
+        n = len(list((b / "frames").glob("*.jpg")))
+    print(f"render_bundle {args.offline_m:.0f} m: {n} frames in {dt:.1f} s = {n / dt:.1f} frames/s "
+          f"({n / dt / cfg.camera.fps:.2f} x real time, with JPEG writes and ground truth)")
     return 0
 
 

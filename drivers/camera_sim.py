@@ -84,6 +84,7 @@ class SimCamera(Camera):
             raise CameraError("sim camera: start after close")
         if self._renderer is None:
             self._renderer = GroundRenderer(self._model, self.road)
+            self._vignette3 = cv2.cvtColor(self._renderer.vignette, cv2.COLOR_GRAY2BGR)
             self._noise = SensorNoise(self.cfg.sim.camera.noise_sigma, self.height, self.width, self.cfg.sim.road.seed)
         if self._t0 is None:
             self._t0 = self._clock()
@@ -113,16 +114,19 @@ class SimCamera(Camera):
                 wait_s = (t_slot + self._exposure_ns - now) / 1e9      # ready when its exposure ends
             else:
                 wait_s = (t_slot - now) / 1e9 if stalled else 0.0    # virtual clock: only a stall waits
-            if wait_s > timeout_s:
-                if self._pace:
-                    time.sleep(max(timeout_s, 0.0))
-                raise CameraStallError(f"sim camera: no frame within {timeout_s:.2f} s")
-            if self._pace and wait_s > 0:
-                time.sleep(wait_s)
-            self._next_seq = seq + 1
-            corrupt = self._corrupt > 0
-            if corrupt:
-                self._corrupt -= 1
+            stall = wait_s > timeout_s
+            if not stall:
+                self._next_seq = seq + 1
+                corrupt = self._corrupt > 0
+                if corrupt:
+                    self._corrupt -= 1
+        # sleep outside the lock, so faults can be scripted from another thread meanwhile
+        if stall:
+            if self._pace:
+                time.sleep(max(timeout_s, 0.0))
+            raise CameraStallError(f"sim camera: no frame within {timeout_s:.2f} s")
+        if self._pace and wait_s > 0:
+            time.sleep(wait_s)
         image, pose = self._render(seq, t_slot, corrupt)
         delivered = self._clock()
         self.history.append(DeliveredFrame(seq, t_slot, delivered, pose, corrupt))
@@ -164,11 +168,13 @@ class SimCamera(Camera):
             optical = self._renderer.render(pose, speed, cc.exposure_us * 1e-6, sc.motion_blur)
             t_s = (t_ns - self._t0) / 1e9
             g = self._vib.exposure_gain(t_s) * cc.exposure_us * cc.analogue_gain / NOMINAL_EXPOSURE
-            gain = self._renderer.vignette * np.float32(g)
-            if self._shadows is not None:
+            if self._shadows is None:
+                lit = cv2.multiply(optical, self._vignette3, scale=g, dtype=cv2.CV_32F)
+            else:
                 wnd = self._renderer.current_window
-                gain = gain * self._shadows.sample(wnd.k0, wnd.k1, self._renderer.last_map, wnd.row0)
-            img = self._noise.apply(cv2.multiply(optical, cv2.cvtColor(gain, cv2.COLOR_GRAY2BGR), dtype=cv2.CV_32F))
+                light = self._renderer.vignette * self._shadows.sample(wnd.k0, wnd.k1, self._renderer.last_map, wnd.row0)
+                lit = cv2.multiply(optical, cv2.cvtColor(light, cv2.COLOR_GRAY2BGR), scale=g, dtype=cv2.CV_32F)
+            img = self._noise.apply(lit)
         if self._truth is not None:
             self._truth.frame(seq, t_ns, pose, speed, dist)
         return img, pose
