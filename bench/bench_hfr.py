@@ -80,7 +80,7 @@ def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg) -> dict:
     return {"variants": rows, "speed": speed}
 
 
-def sim_run(distance_m: float, seeds: str) -> dict:
+def sim_run(distance_m: float, variant: str) -> dict:
     """Render a drive, stitch it, run rover-hfr, measure the simulator's crack mask the same way."""
     from drivers.sim.offline import render_bundle
     from drivers.sim.truth import load_truth
@@ -98,10 +98,7 @@ def sim_run(distance_m: float, seeds: str) -> dict:
         t0 = time.perf_counter()
         stitch_bundle(b, progress=False)
         out["stitch_s"] = round(time.perf_counter() - t0, 1)
-        det = None
-        if seeds == "coarse-truth":
-            det = lambda name: (lambda bgr: np.zeros(bgr.shape[:2], np.uint8))
-        res = run_hfr(b, HfrOptions(progress=False), say=lambda m: print(m, file=sys.stderr), detector=det)
+        res = run_hfr(b, HfrOptions(variant=variant, progress=False), say=lambda m: print(m, file=sys.stderr))
         out["hfr_s"] = round(res.seconds, 1)
         out["notes"] = res.notes
         met = json.loads((b / "hfr" / "metrics.json").read_text())
@@ -120,7 +117,34 @@ def sim_run(distance_m: float, seeds: str) -> dict:
                         "mean_width_mm": round(s.mean_width_px * r_mm, 2), "max_width_mm": round(s.max_width_px * r_mm, 2)}
         out["hfr"] = {k: met["run"][k] for k in ("count", "total_length_m", "mean_width_mm", "max_width_mm")}
         out["strip_m"] = round(float(xy1[0] - xy0[0]), 2)
+        out["variant"] = variant
+        # pixel agreement of the refined mask tiles with the truth mask on the strip grid
+        out["pixels"] = strip_pixel_scores(b, store, truth)
     return out
+
+
+def strip_pixel_scores(b: Path, store, truth) -> dict:
+    """Exact and 2-px scores of hfr/tiles against the simulator mask resampled onto each strip tile."""
+    exact, tol = M.PixelCounts(), M.PixelCounts()
+    T = store.tile_px
+    for tu, tv in store.tile_keys:
+        p = b / "hfr" / "tiles" / f"u{tu:+05d}_v{tv:+05d}.png"
+        pred = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        if pred is None:
+            continue
+        _, valid = store.read_region(tu * T, tv * T, (tu + 1) * T, (tv + 1) * T)
+        vv, uu = np.mgrid[tv * T:(tv + 1) * T, tu * T:(tu + 1) * T]
+        xy = store.pixel_to_run(np.stack([uu.ravel(), vv.ravel()], 1).astype(np.float64))
+        x0, x1 = max(xy[:, 0].min() - 0.01, truth.x_range_m[0]), min(xy[:, 0].max() + 0.01, truth.x_range_m[1])
+        if x1 <= x0:
+            continue
+        _, mask = truth.texture(x0, x1)
+        tuv = truth.ground_to_texture_px(xy, x0).astype(np.float32).reshape(T, T, 2)
+        gt = cv2.remap(mask.astype(np.uint8) * 255, tuv[..., 0], tuv[..., 1], cv2.INTER_LINEAR) > 127
+        exact += M.pixel_counts((pred > 0) & valid, gt & valid)
+        tol += M.pixel_counts((pred > 0) & valid, gt & valid, 2)
+    return {"f1": round(exact.f1, 3), "iou": round(exact.iou, 3), "precision": round(exact.precision, 3),
+            "recall": round(exact.recall, 3), "f1_tol2": round(tol.f1, 3)}
 
 
 def main(argv=None) -> int:
@@ -129,6 +153,7 @@ def main(argv=None) -> int:
     ap.add_argument("--split", type=Path, default=Path("models/split.json"))
     ap.add_argument("--seeds", default="yolo", choices=("yolo", "coarse-truth"))
     ap.add_argument("--sim", type=float, default=0.0, help="also a simulated drive of this many metres")
+    ap.add_argument("--sim-variant", default="yolo+hfr", help="rover-hfr variant on the simulated run")
     a = ap.parse_args(argv)
     import onnxruntime  # noqa: F401  (fail early if missing)
     cv2.setNumThreads(1)
@@ -143,7 +168,7 @@ def main(argv=None) -> int:
               f"{r['cldice']:.3f} | {r['states']} |")
     print("speed:", res["speed"])
     if a.sim > 0:
-        res["sim"] = sim_run(a.sim, a.seeds)
+        res["sim"] = sim_run(a.sim, a.sim_variant)
         print("sim:", res["sim"])
     print(json.dumps(res))
     return 0
