@@ -9,7 +9,7 @@ RSS. The baseline, measured in the same invocation, is the simulated camera alon
 (render + pacing, nothing written) at the same rate: the daemon's own cost is the
 difference. Memory must not grow with distance: compare the two peak RSS figures.
 
-    .venv/bin/python -m bench.bench_capture [--distances 10 100] [--speed 2.0] [--fps 10]
+    .venv/bin/python -m bench.bench_capture [--distances 10 100] [--speed 0.5] [--fps 10]
 """
 from __future__ import annotations
 
@@ -33,6 +33,13 @@ def _cpu_s() -> float:
 
 def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _rss_mb() -> float:
+    for line in open("/proc/self/status"):
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
 
 
 def _config(distance_m: float, speed_mps: float, fps: float, out: Path):
@@ -64,9 +71,23 @@ def measure_daemon(distance_m: float, speed_mps: float, fps: float) -> dict:
         cfg = _config(distance_m, speed_mps, fps, Path(tmp))
         d = daemon_mod.Daemon(cfg, exit_after_runs=1)
         threading.Thread(target=lambda: (d.ready.wait(), d.hw.sim.button.tap(0.1)), daemon=True).start()
+        rss_by_quarter: dict[int, float] = {}
+        done = threading.Event()
+
+        def sample_rss():              # RSS as the run passes 25/50/75 % of its distance
+            while not done.wait(0.5):
+                r = d.run_obj
+                if r is not None:
+                    q = int(4 * r.distance_m / distance_m)
+                    if 1 <= q <= 3 and q not in rss_by_quarter:
+                        rss_by_quarter[q] = round(_rss_mb(), 1)
+
+        threading.Thread(target=sample_rss, daemon=True).start()
         cpu0, t0 = _cpu_s(), time.monotonic()
         d.run()
         wall, cpu = time.monotonic() - t0, _cpu_s() - cpu0
+        done.set()
+        rss_end = round(_rss_mb(), 1)
         rd = BundleReader(d.bundles[-1])
         frames = rd.frames()
         seqs = np.loadtxt(rd.path / "frames.csv", delimiter=",", skiprows=1, usecols=3, dtype=np.int64, ndmin=1)
@@ -83,7 +104,8 @@ def measure_daemon(distance_m: float, speed_mps: float, fps: float) -> dict:
             "interval_jitter_ms_p99": round(float(np.percentile(np.abs(dt_ms - period_ms), 99)), 3),
             "capture_to_disk_ms_p50": round(float(np.percentile(lat_ms, 50)), 2),
             "capture_to_disk_ms_p99": round(float(np.percentile(lat_ms, 99)), 2),
-            "cpu_share": round(cpu / wall, 3), "peak_rss_mb": round(_peak_rss_mb(), 1)}
+            "cpu_share": round(cpu / wall, 3), "peak_rss_mb": round(_peak_rss_mb(), 1),
+            "rss_mb_at_25_50_75_100pct": [rss_by_quarter.get(q) for q in (1, 2, 3)] + [rss_end]}
 
 
 def measure_camera_only(seconds: float, speed_mps: float, fps: float) -> dict:
@@ -96,10 +118,13 @@ def measure_camera_only(seconds: float, speed_mps: float, fps: float) -> dict:
         with SimCamera(cfg, vehicle, pace=True) as cam:
             cam.start()
             vehicle.command_speed(speed_mps)
+            warm_until = time.monotonic() + 3.0       # the first road sections are generated here
+            while time.monotonic() < warm_until:
+                cam.capture(10.0)
             cpu0, t0 = _cpu_s(), time.monotonic()
             seqs = []
             while time.monotonic() - t0 < seconds:
-                seqs.append(cam.capture(2.0).seq)
+                seqs.append(cam.capture(10.0).seq)
             wall, cpu = time.monotonic() - t0, _cpu_s() - cpu0
     return {"frames": len(seqs), "rate_fps": round((len(seqs) - 1) / wall, 3),
             "seq_gaps": int(np.sum(np.diff(seqs) - 1)), "cpu_share": round(cpu / wall, 3),
@@ -127,9 +152,9 @@ def _spawn(what: str, args) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--distances", type=float, nargs="+", default=[10.0, 100.0])
-    ap.add_argument("--speed", type=float, default=2.0, help="driving speed, m/s (faster = shorter benchmark)")
+    ap.add_argument("--speed", type=float, default=0.5, help="driving speed, m/s (the rover's 0.5 by default)")
     ap.add_argument("--fps", type=float, default=10.0)
-    ap.add_argument("--seconds", type=float, default=10.0, help="duration of the camera-only baseline")
+    ap.add_argument("--seconds", type=float, default=20.0, help="duration of the camera-only baseline")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:

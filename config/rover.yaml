@@ -69,6 +69,7 @@ vision:
     enhance_sharpen: 0.5  # weight of the Laplacian sharpening term (range [0.0, 5.0])
     register_scale: 0.5  # SIFT runs on the bird's-eye view resized by this factor (range [0.1, 1.0])
     sift_features: 500  # SIFT keypoints per frame (range [50, 5000])
+    keyframe_m: 0.2  # frames register to a keyframe until it lies this far behind (fewer links in the chain = less drift) (range [0.0, 2.0])
     min_inliers: 20  # fewer RANSAC inliers = rejected registration, odometry used (range [6, 1000])
     max_disagreement_mm: 25.0  # registration further than this from the odometry prediction is rejected (range [1.0, 500.0])
     blend_sigma_px: 6.0  # width of the Gaussian alpha ramp at the stitching frontier (range [0.5, 100.0])
@@ -81,11 +82,13 @@ vision:
     tile_px: 1024  # strip tile size, px (range [64, 8192])
     cache_tiles: 8  # strip tiles held in memory (range [2, 256])
     stretch_px: 1024  # finished strip handed to the detector in stretches of this many columns (range [64, 100000])
-    flush_every: 20  # write tiles, strip.json and trajectory.csv every N frames (range [1, 100000])
+    flush_every: 50  # write tiles, strip.json and trajectory.csv every N frames (range [1, 100000])
   detect:
     enabled: true  # run the crack detector during the run
     model: models/crack-yolov8n-seg.onnx  # YOLOv8-seg ONNX model
     confidence: 0.3  # minimum instance confidence (range [0.0, 1.0])
+    threads: 1  # onnxruntime intra-op threads of the on-board detector (range [1, 16])
+    queue_size: 4  # strip stretches waiting for the detector before new ones are dropped (range [1, 100])
 
 sim:
   road:

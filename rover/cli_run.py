@@ -18,7 +18,7 @@ from rover.bundle_repair import rehash_bundle
 from rover.config import RoverConfig, load_config
 from rover.configschema import add_overrides, apply_overrides
 from rover.daemon import Daemon
-from rover.errors import ConfigError
+from rover.errors import ConfigError, StateError
 from rover.logsetup import setup_logging
 from rover.notify import notifier_from_env
 
@@ -80,16 +80,26 @@ def _drive(args: argparse.Namespace) -> int:
         stop.set()
         presser.join()
         daemon.notifier.close()
+        # the camera wrote its ground truth when it closed: into the bundle, even after a fault
+        _adopt_truth(daemon, truth_tmp)
     if not daemon.bundles:
-        raise ConfigError("the run did not start")     # only when stopped before the first frame
-    bundle = daemon.bundles[-1]
-    if truth_tmp.is_dir():
-        shutil.move(str(truth_tmp), str(bundle / "sim"))
-        rehash_bundle(bundle)
-    else:
-        log.warning("the simulated camera wrote no ground truth into %s", truth_tmp)
-    print(bundle, flush=True)
+        raise StateError("rover drive: stopped before the run started")
+    print(daemon.bundles[-1], flush=True)
     return 0
+
+
+def _adopt_truth(daemon: Daemon, truth_tmp: Path) -> None:
+    if not truth_tmp.is_dir():
+        log.warning("the simulated camera wrote no ground truth into %s", truth_tmp)
+        return
+    if not daemon.bundles:
+        shutil.rmtree(truth_tmp)
+        return
+    bundle = daemon.bundles[-1]
+    shutil.move(str(truth_tmp), str(bundle / "sim"))
+    if (bundle / "manifest.json").is_file():
+        rehash_bundle(bundle)
+    log.info("simulator ground truth in %s", bundle / "sim")
 
 
 def register(subparsers) -> None:

@@ -79,6 +79,7 @@ class Daemon:
         self.fault: BaseException | None = None
         self._shutdown_reason: str | None = None
         self._start_requested: str | None = None
+        self._run_lock = threading.Lock()      # the heartbeat thread logs odometry into the run
 
     # ---- control from outside the loop (signal handlers, tools) --------------------
     def request_shutdown(self, reason: str) -> None:
@@ -248,9 +249,10 @@ class Daemon:
                 self._finish_run()
 
     def _on_odometry(self, odo) -> None:
-        r = self.run_obj
-        if r is not None and odo.t_ns >= r.start_t_ns:
-            r.writer.log_speed(odo)
+        with self._run_lock:
+            r = self.run_obj
+            if r is not None and odo.t_ns >= r.start_t_ns:
+                r.writer.log_speed(odo)
 
     def _begin_stop(self, reason: str) -> None:
         r = self.run_obj
@@ -270,7 +272,8 @@ class Daemon:
                 r.worker.close(tick=self._keep_alive)
                 counts = {"vision_submitted": r.worker.submitted, "vision_dropped": r.worker.dropped}
         finally:
-            self.run_obj = None
+            with self._run_lock:
+                self.run_obj = None
             state = State.FAULT if fault is not None else State.IDLE
             reason = f"fault: {type(fault).__name__}: {fault}" if fault else r.stop_reason
             self._set_state(state, reason, writer=r.writer)
@@ -295,27 +298,28 @@ class Daemon:
 
     # ---- faults ----------------------------------------------------------------------
     def _on_fault(self, e: BaseException) -> None:
+        """Stop the motors, close the bundle, say why. Each step is tried even if one before
+        failed; their own failures are logged, and ``e`` is what propagates."""
         self.fault = e
         log.error("FAULT: %s: %s", type(e).__name__, e)
         if self.hw is not None:
-            try:
-                self.hw.motor.stop()
-            except Exception as stop_error:     # the link may be what failed; its failsafe acts
-                log.error("stop command failed (%s); the controller failsafe stops the motors", stop_error)
+            # if the link itself is what failed, the controller's failsafe stops the motors
+            self._attempt("stop command", self.hw.motor.stop)
         r = self.run_obj
         if r is not None:
             if not r.writer.closed:
-                r.writer.log_event("fault", error=type(e).__name__, message=str(e))
+                self._attempt("fault event", r.writer.log_event, "fault", error=type(e).__name__, message=str(e))
             r.stop_reason = r.stop_reason or f"fault: {type(e).__name__}"
-            try:
-                self._finish_run(fault=e)
-            except Exception as close_error:    # e.g. no space for the manifest: repair will write it
-                log.error("closing the bundle after the fault failed: %s", close_error)
+            # e.g. no space left for the manifest: `rover bundle repair` writes it later
+            self._attempt("closing the bundle", self._finish_run, fault=e)
         self.state = State.FAULT
-        self.notifier.status(self.status_text(), force=True)
+        self._attempt("STATUS", self.notifier.status, self.status_text(), force=True)
         if self.hw is not None:
-            try:
-                self.hw.operator.notify(f"FAULT: {type(e).__name__}: {e}")
-            except Exception as notify_error:   # the console may be what failed
-                log.error("could not tell the operator: %s", notify_error)
+            self._attempt("telling the operator", self.hw.operator.notify, f"FAULT: {type(e).__name__}: {e}")
 
+    @staticmethod
+    def _attempt(what: str, fn, *args, **kwargs) -> None:
+        try:
+            fn(*args, **kwargs)
+        except Exception as err:
+            log.error("after the fault, %s failed: %s: %s", what, type(err).__name__, err)
