@@ -22,8 +22,8 @@ class WindowParams:
     size_px: int = opt(33, min=8, max=513, help="window side, px")
     stride_px: int = opt(16, min=2, max=256, help="one window per seed cell of this size")
     search_px: int = opt(4, min=0, max=64, help="how far a window may move to catch more boundary")
-    dark_quantile: float = opt(0.5, min=0.05, max=1.0,
-                               help="the crack statistics use the seed pixels darker than this quantile")
+    dark_quantile: float = opt(0.25, min=0.05, max=1.0,
+                               help="crack pixels of a seed: darker than halfway from this quantile to the background")
     min_sigma: float = opt(4.0, min=0.5, max=64.0, help="floor of the crack intensity spread, grey levels")
 
 
@@ -80,11 +80,16 @@ def local_statistics(phi: np.ndarray, seed: np.ndarray, boundary: np.ndarray,
         bg = p[~s]
         if vals.size < 3 or bg.size < 3:
             continue
+        mu_b = float(np.partition(bg, bg.size // 2)[bg.size // 2])
+        # The crack part of the seed: its pixels darker than halfway from its dark quantile to
+        # the background. A fat seed's background pixels fall above; a thin seed keeps them all.
         k = max(int(params.dark_quantile * vals.size) - 1, 0)
-        dark = np.partition(vals, k)[:k + 1]            # the darker part of the seed
+        q = float(np.partition(vals, k)[k])
+        dark = vals[vals <= 0.5 * (q + mu_b)]
+        if dark.size < 3:
+            dark = np.partition(vals, k)[:k + 1]
         mu_c = float(dark.mean())
         sig = max(float(dark.std()), params.min_sigma)
-        mu_b = float(np.partition(bg, bg.size // 2)[bg.size // 2])
         if mu_b <= mu_c:          # no darker structure here: the window says nothing
             continue
         acc[0, y0:y1, x0:x1] += mu_c
