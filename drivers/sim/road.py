@@ -219,7 +219,8 @@ class VirtualRoad:
         return np.concatenate(imgs, axis=1), np.concatenate(masks, axis=1)
 
     # ---- generation --------------------------------------------------------
-    def _tile(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
+    def _tile(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray | None, float]:
+        """Views into a photo (no copies): image, crack mask (None = clean), brightness jitter."""
         rng = np.random.default_rng([self.cfg.seed, i, j, 99])
         ph = self._photos[int(rng.integers(len(self._photos)))]
         h, w = ph.clean.shape[:2]
@@ -229,9 +230,9 @@ class VirtualRoad:
         src = ph.cracked if keep_crack else ph.clean
         sl = (slice(oy, oy + self.tile_px), slice(ox, ox + self.tile_px))
         k = int(rng.integers(8))
-        img = _dihedral(src[sl], k) * np.float32(rng.uniform(0.96, 1.04))   # patchy asphalt
-        mask = _dihedral(ph.mask[sl], k) if keep_crack else np.zeros((self.tile_px,) * 2, np.float32)
-        return img, mask
+        jitter = float(rng.uniform(0.96, 1.04))                      # patchy asphalt
+        mask = _dihedral(ph.mask[sl], k) if keep_crack else None
+        return _dihedral(src[sl], k), mask, jitter
 
     def _build_section(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         n, rows, P, T = self.section_cols, self.rows, self.pitch_px, self.tile_px
@@ -246,11 +247,13 @@ class VirtualRoad:
                 va, vb = max(b0, 0), min(b0 + T, rows)
                 if ua >= ub or va >= vb:
                     continue
-                img, mask = self._tile(i, j)
+                img, mask, jitter = self._tile(i, j)
                 ts = (slice(va - b0, vb - b0), slice(ua - a0, ub - a0))
                 w = self._feather[ts]
-                acc[va:vb, ua:ub] += img[ts] * w[..., None]
-                macc[va:vb, ua:ub] += mask[ts] * w
+                # the jitter scales the image, not the weight, so normalising keeps it
+                acc[va:vb, ua:ub] += img[ts] * (w * np.float32(jitter))[..., None]
+                if mask is not None:
+                    macc[va:vb, ua:ub] += mask[ts] * w
                 wsum[va:vb, ua:ub] += w
         np.reciprocal(wsum, out=wsum)
         photo_mask = macc * wsum >= 0.5
@@ -258,8 +261,8 @@ class VirtualRoad:
         cover, dark, centre = paint_cracks(self.cracks, x0, self.width_m / 2, self.cfg.resolution_mm, (rows, n))
         # soft crack edges: a halo of the blurred darkening around the sharp core
         soft = np.maximum(dark, cv2.GaussianBlur(dark, (0, 0), 1.2) * 0.6)
-        light = cv2.cvtColor(wsum * (1.0 - soft), cv2.COLOR_GRAY2BGR)      # 1/weights x crack shading
-        bgr = cv2.multiply(acc, light, dtype=cv2.CV_8U)                     # rounds and saturates
+        acc *= (wsum * (1.0 - soft))[..., None]               # 1/weights x crack shading, in place
+        bgr = cv2.convertScaleAbs(acc)                        # rounds and saturates to uint8
         mask = photo_mask | (cover >= 0.5) | centre
         for (mx, my, rad, col) in self._markers:
             uv = self.ground_to_texture_px(np.array([[mx, my]]))[0] - (c_lo, 0)
