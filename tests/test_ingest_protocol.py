@@ -213,3 +213,15 @@ def test_creating_the_same_file_again_resumes_the_existing_upload(server):
     assert request(server, "POST", "/files/", other)[0].getheader("Location") != url
     bad = dict(h, **{"Upload-Metadata": tus.encode_metadata({"bundle": "b", "path": "p", "sha256": "xyz"})})
     assert request(server, "POST", "/files/", bad)[0].status == 400
+
+
+def test_bundle_uploads_listing_shows_only_this_vehicles_uploads(server):
+    bundle = "20261214T110000Z_rover01"
+    url = create(server, 300, bundle=bundle, path="frames.csv")
+    assert patch(server, url, 0, b"z" * 100)[0].status == 204
+    resp, body = request(server, "GET", f"/bundles/{bundle}/uploads")
+    assert resp.status == 200
+    assert json.loads(body)["uploads"] == [{"path": "frames.csv", "url": url, "offset": 100, "length": 300, "sha256": ""}]
+    assert json.loads(request(server, "GET", f"/bundles/{bundle}/uploads", vehicle="rover02")[1])["uploads"] == []
+    assert request(server, "GET", "/bundles/.x/uploads")[0].status == 400
+    assert request(server, "GET", f"/bundles/{bundle}/uploads", vehicle=None)[0].status == 401

@@ -6,12 +6,10 @@ tests check that the pieces are sound (a valid bundle, a server that starts and 
 from __future__ import annotations
 
 import csv
-import os
 import signal
 import socket
 import subprocess
 import sys
-import time
 import urllib.request
 from pathlib import Path
 

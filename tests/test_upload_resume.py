@@ -131,3 +131,43 @@ def test_delivered_bundle_is_not_sent_again(tmp_path):
         assert third.stats.bytes_sent == 0
         assert load_state(bundle).confirmed == {k: v["sha256"] for k, v in
                                                 json.loads((bundle / "manifest.json").read_text())["files"].items()}
+
+
+def test_uploads_expired_on_the_server_are_sent_again(tmp_path):
+    bundle = make_bundle(tmp_path / "runs", "rover01", total_mb=3.0, seed=24)
+    tokens = write_tokens(tmp_path / "tokens.txt")
+    tok = write_token_file(tmp_path / "token", "rover01")
+    data = tmp_path / "data"
+    srv = IngestProcess(data, tokens, None, "--no-worker", "--expire-hours", str(0.5 / 3600)).start()
+    try:
+        argv = [sys.executable, "-m", "tools.upload", str(bundle), "--to", srv.url, "--token-file", str(tok),
+                "--chunk-mb", str(CHUNK / (1 << 20)), "--quiet", "--bandwidth-kbps", str(3e6 * 8 / 1000)]
+        first = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        _wait_for(lambda: len(load_state(bundle).files if (bundle / "upload.json").exists() else {}) >= 5
+                  and sum(1 for f in load_state(bundle).files.values() if f.done) >= 3, 30, "some files done")
+        first.send_signal(signal.SIGKILL)
+        first.wait(10)
+        srv.stop()
+        time.sleep(0.6)
+        srv.start()                       # start-up removes the expired partial uploads
+        assert list((data / "partial").iterdir()) == []
+        up = BundleUploader(bundle, srv.url, TOKENS["rover01"], chunk_bytes=CHUNK)
+        assert up.upload().delivered
+        assert up.stats.bytes_already_on_server == 0 and up.stats.bytes_sent == up.stats.bytes_total
+    finally:
+        srv.stop()
+    _assert_delivered_identical(bundle, data / "bundles" / bundle.name)
+
+
+def test_committed_but_not_recorded_is_confirmed_without_resending(tmp_path):
+    """The client died after the server published the bundle but before upload.json said so."""
+    bundle = make_bundle(tmp_path, "rover01", total_mb=0.5, seed=25)
+    tokens = write_tokens(tmp_path / "tokens.txt")
+    with IngestProcess(tmp_path / "data", tokens, None, "--no-worker") as srv:
+        BundleUploader(bundle, srv.url, TOKENS["rover01"]).upload()
+        st = json.loads((bundle / "upload.json").read_text())
+        st.update(state="uploading", delivered_utc=None, confirmed={})
+        (bundle / "upload.json").write_text(json.dumps(st))
+        again = BundleUploader(bundle, srv.url, TOKENS["rover01"])
+        assert again.upload().delivered and again.stats.bytes_sent == 0
+        assert len(load_state(bundle).confirmed) == len(json.loads((bundle / "manifest.json").read_text())["files"])

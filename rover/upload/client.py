@@ -34,7 +34,7 @@ class _Transient(Exception):
     """A failure worth retrying after a back-off (server restarting, link down, 5xx)."""
 
 
-class _Gone(Exception):
+class _Gone(_Transient):
     """The server no longer has this upload (expired or removed): create it again."""
 
 
@@ -97,6 +97,7 @@ class BundleUploader:
         self.stats = UploadStats()
         self._bar = None
         self._offsets: dict[str, int] = {}
+        self._held_at_start: dict[str, int] = {}
         self._t_saved = -1e9
         self._with_body = False
 
@@ -125,10 +126,13 @@ class BundleUploader:
         async with aiohttp.ClientSession(headers=headers, timeout=timeout) as http:
             self._open_bar()
             try:
-                if not st.files:
-                    if not await self._retrying(self._commit, http, st, files, True):
-                        return st           # the server already holds this very bundle (state was lost)
-                    self._save(st, force=True)      # from now on a later run knows it resumes
+                # the server may hold this very bundle already (state lost, or killed before saving
+                # the confirmation): then it confirms without a byte sent
+                if not await self._retrying(self._commit, http, st, files, True):
+                    return st
+                self._save(st, force=True)          # from now on a later run knows it resumes
+                if not self._with_body:
+                    await self._retrying(self._reconcile, http, st, sizes, hashes)
                 for _round in range(3):
                     for rel in order:
                         await self._retrying(self._send_file, http, st, rel, sizes[rel], hashes[rel])
@@ -137,6 +141,8 @@ class BundleUploader:
                         return st
                     for rel in missing:            # expired on the server meanwhile: send again
                         st.files.pop(rel, None)
+                        self.stats.bytes_already_on_server -= self._held_at_start.pop(rel, 0)
+                        self._offsets.pop(rel, None)
                     self._save(st, force=True)
                 raise UploadError(f"{self.bundle.name}: server keeps reporting files missing: {', '.join(missing[:5])}")
             finally:
@@ -144,6 +150,37 @@ class BundleUploader:
                     self._save(st, force=True)
                 if self._bar is not None:
                     self._bar.close()
+
+    async def _reconcile(self, http: aiohttp.ClientSession, st: UploadState, sizes: dict[str, int],
+                         hashes: dict[str, str]) -> None:
+        """Resuming: take the server's list of this bundle's uploads as the truth.
+
+        Files the server has get their URL (also those whose URL was never saved), files it
+        lacks lose theirs; after that the server is known to hold nothing else, so small
+        files may travel with their creation again.
+        """
+        url = urljoin(self.server_url, f"bundles/{self.bundle.name}/uploads")
+        async with http.get(url) as resp:
+            text = await resp.text()
+            if resp.status in (404, 405):
+                return                              # a server without the listing: HEAD each URL instead
+            self._check_status(resp, f"list uploads of {self.bundle.name}", text)
+            listed = _json_or_empty(text).get("uploads") or []
+        held: dict[str, dict] = {}
+        for u in listed:
+            rel = u.get("path")
+            if rel in sizes and u.get("length") == sizes[rel] and u.get("sha256") in ("", hashes[rel]):
+                if rel not in held or u.get("offset", 0) > held[rel].get("offset", 0):
+                    held[rel] = u
+        for rel in sizes:
+            if rel in held:
+                fs = st.files.setdefault(rel, FileState(bytes=sizes[rel]))
+                fs.url = urljoin(self.server_url, held[rel]["url"])
+                fs.done = held[rel].get("offset") == sizes[rel]
+            else:
+                st.files.pop(rel, None)             # never created, expired, or already gone
+        self._save(st, force=True)
+        self._with_body = True
 
     # ---- retries -------------------------------------------------------------
     async def _retrying(self, op, *args):
@@ -239,6 +276,7 @@ class BundleUploader:
         """Record that the server holds ``offset`` bytes of ``rel``; moves the progress bar."""
         if first_look and rel not in self._offsets:
             self.stats.bytes_already_on_server += offset
+            self._held_at_start[rel] = offset
         delta = offset - self._offsets.get(rel, 0)
         self._offsets[rel] = offset
         if self._bar is not None and delta > 0:

@@ -7,6 +7,7 @@ Routes (all but OPTIONS need ``Authorization: Bearer <token>``; ``/files`` route
 - ``POST /files/``: create an upload; ``Upload-Metadata`` carries ``bundle``, ``path`` and
   optionally ``sha256``; the same file created again gets the existing upload back.
 - ``HEAD|PATCH|DELETE /files/<id>``: offset, append one checksummed chunk, terminate.
+- ``GET /bundles/<name>/uploads``: this vehicle's partial uploads of the bundle (for a resume).
 - ``POST /bundles/<name>/commit`` with ``{"manifest_sha256": hex}``: verify and publish;
   answers the sha256 of every manifest file as the server computed it.
 - ``GET /status``: what this vehicle delivered, what rover-hfr made of it, what is partial.
@@ -94,6 +95,7 @@ class IngestServer:
         app.router.add_patch("/files/{id}", self.patch)
         app.router.add_delete("/files/{id}", self.delete)
         app.router.add_post("/bundles/{name}/commit", self.commit)
+        app.router.add_get("/bundles/{name}/uploads", self.bundle_uploads)
         app.router.add_get("/status", self.status)
         app.on_startup.append(self._start_reaper)
         app.on_cleanup.append(self._stop_reaper)
@@ -252,6 +254,14 @@ class IngestServer:
             log.info("%s: bundle %s verified and published (%d files, %d bytes)", vehicle, bundle,
                      len(result.files), nbytes)
         return web.json_response(result.to_json())
+
+    async def bundle_uploads(self, request: web.Request) -> web.Response:
+        """This vehicle's partial uploads of one bundle: one request tells a resuming client what is here."""
+        bundle = tus.check_bundle_name(request.match_info["name"])
+        uploads = [{"path": u.path, "url": f"/files/{u.id}", "offset": u.offset, "length": u.length,
+                    "sha256": u.expected_sha256}
+                   for u in self.store.of_bundle(request["vehicle"], bundle) if not self.store.is_expired(u)]
+        return web.json_response({"bundle": bundle, "uploads": uploads})
 
     async def status(self, request: web.Request) -> web.Response:
         vehicle = request["vehicle"]
