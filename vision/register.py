@@ -100,7 +100,12 @@ class Registrar:
         det = float(np.linalg.det(H[:2, :2] / H[2, 2]))
         if not (0.9 < det < 1.1) or np.abs(H[2, :2]).max() > 2e-4:
             return Registration(False, f"degenerate homography (det {det:.3f})", H, None, n_in, len(good))
-        rigid = fit_rigid(src, dst)
+        # rigid motion of the homography over the inliers' box, sampled evenly: fitting the
+        # keypoints themselves lets their uneven spread turn pitch keystone into rotation noise
+        lo, hi = src.min(axis=0), src.max(axis=0)
+        gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], 8), np.linspace(lo[1], hi[1], 8))
+        grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        rigid = fit_rigid(grid, _apply(H, grid))
         c = np.array([centre_px], dtype=np.float64)
         gap = float(np.linalg.norm(_apply(rigid, c) - _apply(predicted, c)))
         rot = float(np.degrees(np.arctan2(rigid[1, 0], rigid[0, 0])))
@@ -130,3 +135,4 @@ def fit_rigid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     M = np.eye(3)
     M[:2, :2], M[:2, 2] = R, t
     return M
+

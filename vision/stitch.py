@@ -54,7 +54,7 @@ class _Ref:
     t_ns: int
     odo_m: float
     heading_rad: float
-    H: np.ndarray
+    H: np.ndarray                # rigid placement of the BEV in the strip
     features: Features
 
 
@@ -220,7 +220,12 @@ class Stitcher:
             sel = np.linspace(0, len(reg.src) - 1, min(len(reg.src), 60)).astype(int)
             win.links.append((ref.index, reg.src[sel], reg.dst[sel]))
         self._window.append(win)
-        self._ref = _Ref(index, t_ns, odo_m, heading_rad, H, feats)
+        # keep registering to the keyframe while it overlaps well; a fallback frame never becomes one
+        # unless the keyframe is about to fall out of view
+        travelled = (odo_m - ref.odo_m) * self._odo_k
+        weak = reg.ok and reg.inliers < 3 * self.cfg.min_inliers
+        if (reg.ok and (travelled >= self.cfg.keyframe_m or weak)) or travelled >= 1.5 * max(self.cfg.keyframe_m, 0.1):
+            self._ref = _Ref(index, t_ns, odo_m, heading_rad, H, feats)
         return Placement(index, t_ns, H, inliers=reg.inliers, fallback=fallback, reason=reason)
 
     def _paint(self, pl: Placement, bev: np.ndarray) -> None:
@@ -245,19 +250,29 @@ class Stitcher:
 
     def _adjust(self) -> None:
         win = list(self._window)
+        # start the window at a frame whose later links all stay inside it: a frame tied only to a
+        # keyframe outside would be held by the smoothness term alone (a near-free gauge)
+        while True:
+            pos = {w.index: k for k, w in enumerate(win)}
+            outside = [k for k, w in enumerate(win) if k > 0 and any(j not in pos for j, _, _ in w.links)]
+            if not outside:
+                break
+            win = win[max(outside):]
         if len(win) < 3:
             return
-        pos = {w.index: k for k, w in enumerate(win)}
         links = [Link(k, pos[j], src, dst) for k, w in enumerate(win) for (j, src, dst) in w.links if j in pos]
         if not links:
             return
         poses = adjust_window([w.H for w in win], np.array([w.t_s for w in win]), links, self.cfg.ba_smoothness)
+        moved = max(float(np.abs(P[:2, 2] - w.H[:2, 2]).max()) for P, w in zip(poses, win))
+        if not np.isfinite(moved) or moved > 10.0:
+            return          # a correction this large is not a refinement: keep the registrations
         for w, P in zip(win, poses):
             w.H = P
-        if self._ref is not None and self._ref.index == win[-1].index:
-            self._ref.H = poses[-1]
-        # trajectory points of adjusted frames follow their poses
         adjusted = {w.index: w.H for w in win}
+        if self._ref is not None and self._ref.index in adjusted:
+            self._ref.H = adjusted[self._ref.index]
+        # trajectory points of adjusted frames follow their poses
         for k in range(len(self._traj) - 1, max(-1, len(self._traj) - len(win) - 1), -1):
             idx, t, _, _ = self._traj[k]
             if idx in adjusted:
