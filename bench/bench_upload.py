@@ -125,23 +125,29 @@ def timed_copy(src: Path, dst: Path, fsync: bool) -> float:
     return time.perf_counter() - t0
 
 
-def timed_upload(bundle: Path, work: Path, chunk: int, interrupt: str | None = None) -> tuple[float, int, int]:
-    """Seconds to delivery, bytes sent, bytes already on the server at (re)start."""
+def timed_upload(bundle: Path, work: Path, chunk: int, interrupt: str | None = None,
+                 cli: bool = False) -> tuple[float, int, int, float]:
+    """Seconds to delivery, bytes sent, bytes already on the server at (re)start, seconds the
+    server took to restart (server interruption only)."""
     tokens = work / "tokens.txt"
     tokens.write_text(f"rover01 {TOKEN}\n")
     (bundle / "upload.json").unlink(missing_ok=True)
     srv = Server(work / "data", tokens).start()
     try:
         total = bundle_bytes(bundle)
-        if interrupt == "client":
+        if interrupt == "client" or cli:
             tok = work / "token"
             tok.write_text(TOKEN)
             argv = [sys.executable, "-m", "tools.upload", str(bundle), "--to", srv.url, "--token-file", str(tok),
                     "--quiet", "--chunk-mb", str(chunk / (1 << 20))]
             t0 = time.perf_counter()
+            if interrupt is None:
+                out = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, check=True).stdout
+                stats = dict(kv.split("=") for kv in out.split(";")[1].split() if "=" in kv)
+                return time.perf_counter() - t0, int(stats["sent_bytes"]), 0, 0.0
             first = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, text=True)
             while stored_bytes(work / "data") < total / 2 and first.poll() is None:
-                time.sleep(0.002)
+                time.sleep(0.02)
             if first.poll() is not None:
                 raise SystemExit("the client finished before it could be interrupted: use a larger --mb")
             first.send_signal(signal.SIGKILL)
@@ -149,15 +155,18 @@ def timed_upload(bundle: Path, work: Path, chunk: int, interrupt: str | None = N
             out = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, check=True).stdout
             dt = time.perf_counter() - t0
             stats = dict(kv.split("=") for kv in out.split(";")[1].split() if "=" in kv)
-            return dt, int(stats["sent_bytes"]), int(stats["already_on_server"])
+            return dt, int(stats["sent_bytes"]), int(stats["already_on_server"]), 0.0
         up = BundleUploader(bundle, srv.url, TOKEN, chunk_bytes=chunk, backoff_base_s=0.05, backoff_max_s=0.5,
                             max_failures=30)
+        restart = [0.0]
         if interrupt == "server":
             def killer():
                 while up.stats.bytes_sent < total / 2:
                     time.sleep(0.002)
+                t = time.perf_counter()
                 srv.kill()
                 srv.start()
+                restart[0] = time.perf_counter() - t
             th = threading.Thread(target=killer)
             th.start()
         t0 = time.perf_counter()
@@ -165,7 +174,7 @@ def timed_upload(bundle: Path, work: Path, chunk: int, interrupt: str | None = N
         dt = time.perf_counter() - t0
         if interrupt == "server":
             th.join()
-        return dt, up.stats.bytes_sent, up.stats.bytes_already_on_server
+        return dt, up.stats.bytes_sent, up.stats.bytes_already_on_server, restart[0]
     finally:
         srv.stop()
         shutil.rmtree(work / "data", ignore_errors=True)
@@ -186,24 +195,37 @@ def main() -> None:
         nfiles = sum(1 for p in bundle.rglob("*") if p.is_file())
         print(f"# {platform.machine()} Python {platform.python_version()}, load {os.getloadavg()[0]:.1f}; "
               f"bundle {nfiles} files, {total / 1e6:.1f} MB ({args.frames} frames), chunk {args.chunk_mb} MiB")
-        copy_s, copy_sync_s, up_s = [], [], []
+        # every scenario once per round, rounds interleaved: the machine's load hits all alike
+        runs: dict[str, list] = {k: [] for k in ("copy", "copy_fsync", "upload", "server_kill", "cli", "cli_kill")}
         for r in range(args.repeats):
-            copy_s.append(timed_copy(bundle, tmp / f"copy{r}", False))
-            copy_sync_s.append(timed_copy(bundle, tmp / f"copysync{r}", True))
+            runs["copy"].append(timed_copy(bundle, tmp / f"copy{r}", False))
+            runs["copy_fsync"].append(timed_copy(bundle, tmp / f"copysync{r}", True))
             shutil.rmtree(tmp / f"copy{r}")
             shutil.rmtree(tmp / f"copysync{r}")
-            up_s.append(timed_upload(bundle, tmp, chunk)[0])
-        c, cs, u = (statistics.median(x) for x in (copy_s, copy_sync_s, up_s))
+            runs["upload"].append(timed_upload(bundle, tmp, chunk))
+            runs["server_kill"].append(timed_upload(bundle, tmp, chunk, interrupt="server"))
+            runs["cli"].append(timed_upload(bundle, tmp, chunk, cli=True))
+            runs["cli_kill"].append(timed_upload(bundle, tmp, chunk, interrupt="client"))
+        med = {k: statistics.median(v if k.startswith("copy") else [x[0] for x in v]) for k, v in runs.items()}
         mbps = lambda s: total / s / 1e6                                     # noqa: E731
-        print(f"copytree          {c * 1e3:8.1f} ms  {mbps(c):7.1f} MB/s")
-        print(f"copytree + fsync  {cs * 1e3:8.1f} ms  {mbps(cs):7.1f} MB/s")
-        print(f"tus upload        {u * 1e3:8.1f} ms  {mbps(u):7.1f} MB/s  "
-              f"= {c / u:.3f} x copytree, {cs / u:.3f} x copy+fsync")
-        for mode in ("server", "client"):
-            dt, sent, held = timed_upload(bundle, tmp, chunk, interrupt=mode)
-            resent = sent - (total - held)
-            print(f"{mode} killed at 50%: {dt * 1e3:8.1f} ms ({(dt - u) * 1e3:+.0f} ms vs uninterrupted), "
-                  f"bytes sent again {resent} (chunk {chunk}), already on server at resume {held}")
+        print(f"medians of {args.repeats} interleaved rounds")
+        print(f"copytree                 {med['copy'] * 1e3:8.1f} ms  {mbps(med['copy']):7.1f} MB/s")
+        print(f"copytree + fsync         {med['copy_fsync'] * 1e3:8.1f} ms  {mbps(med['copy_fsync']):7.1f} MB/s")
+        u = med["upload"]
+        print(f"tus upload (in process)  {u * 1e3:8.1f} ms  {mbps(u):7.1f} MB/s  "
+              f"= {med['copy'] / u:.3f} x copytree, {med['copy_fsync'] / u:.3f} x copy+fsync")
+        restart = statistics.median(x[3] for x in runs["server_kill"])
+        resent = max(x[1] - total for x in runs["server_kill"])
+        d = med["server_kill"]
+        print(f"server killed at 50%     {d * 1e3:8.1f} ms  = {(d - u) * 1e3:+.0f} ms vs uninterrupted "
+              f"(server restart {restart * 1e3:.0f} ms); bytes sent again, worst round: {resent} (chunk {chunk})")
+        c = med["cli"]
+        print(f"rover-upload CLI         {c * 1e3:8.1f} ms  {mbps(c):7.1f} MB/s  (process start included)")
+        d = med["cli_kill"]
+        resent = max(x[1] - (total - x[2]) for x in runs["cli_kill"])
+        held = statistics.median(x[2] for x in runs["cli_kill"])
+        print(f"CLI killed at 50%, rerun {d * 1e3:8.1f} ms  = {(d - c) * 1e3:+.0f} ms vs uninterrupted CLI; "
+              f"rerun found {held / 1e6:.1f} MB on the server; bytes sent again, worst round: {resent}")
 
 
 if __name__ == "__main__":
