@@ -43,7 +43,14 @@ def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg) -> dict:
         print(f"(no classical detector: hfr-only skipped: {e})", file=sys.stderr)
     names = ["yolo", *STAGES, "hfr-only"] if classical else ["yolo", *STAGES]
     counts = {n: [M.PixelCounts(), M.PixelCounts(), [], {}] for n in names}
-    t_seed = t_refine = 0.0
+    yolo = None
+    if seeds != "yolo":
+        try:   # YOLO inference is timed on the same images even when it does not seed
+            from vision.refine_variants import base_detector
+            yolo = base_detector("yolo")
+        except Exception as e:  # noqa: BLE001 - a missing model only removes the timing
+            print(f"(no YOLO timing: {e})", file=sys.stderr)
+    t_seed = t_refine = t_yolo = 0.0
     mpix = 0.0
     for stem in stems:
         img, truth = read_pair(data, stem)
@@ -51,6 +58,10 @@ def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg) -> dict:
         t0 = time.perf_counter()
         seed = make_seed(img, truth)
         t_seed += time.perf_counter() - t0
+        if yolo is not None:
+            t0 = time.perf_counter()
+            yolo(img)
+            t_yolo += time.perf_counter() - t0
         t0 = time.perf_counter()
         a = analyse(img, seed, cfg)
         full = condition(a, cfg, "full").mask if a is not None else np.zeros_like(truth)
@@ -74,9 +85,12 @@ def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg) -> dict:
         rows[n] = {"precision": e.precision, "recall": e.recall, "f1": e.f1, "iou": e.iou,
                    "precision_tol2": t.precision, "recall_tol2": t.recall, "f1_tol2": t.f1, "iou_tol2": t.iou,
                    "cldice": float(np.mean(cl)), "states": states}
+    if seeds == "yolo":
+        t_yolo = t_seed
     speed = {"images": len(stems), "megapixels": round(mpix, 3),
-             "seed_ms_per_mp": round(1000 * t_seed / mpix, 1), "hfr_ms_per_mp": round(1000 * t_refine / mpix, 1),
-             "hfr_over_seed": round(t_refine / t_seed, 3) if seeds == "yolo" else None}
+             "yolo_ms_per_mp": round(1000 * t_yolo / mpix, 1) if t_yolo else None,
+             "hfr_ms_per_mp": round(1000 * t_refine / mpix, 1),
+             "hfr_over_yolo": round(t_refine / t_yolo, 3) if t_yolo else None}
     return {"variants": rows, "speed": speed}
 
 
@@ -150,7 +164,7 @@ def strip_pixel_scores(b: Path, store, truth) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", type=Path, default=Path("../shared/data/cfd"))
-    ap.add_argument("--split", type=Path, default=Path("models/split.json"))
+    ap.add_argument("--split", type=Path, default=Path("models/split.json"), help="JSON with a 'val' list")
     ap.add_argument("--seeds", default="yolo", choices=("yolo", "coarse-truth"))
     ap.add_argument("--sim", type=float, default=0.0, help="also a simulated drive of this many metres")
     ap.add_argument("--sim-variant", default="yolo+hfr", help="rover-hfr variant on the simulated run")
