@@ -23,16 +23,21 @@ def test_pending_uploads_only_closed_undelivered_bundles_and_deletes_only_after_
     todo = make_bundle(runs, "rover01", total_mb=0.2, seed=31, stamp="20261214T070000Z")
     running = make_bundle(runs, "rover01", total_mb=0.2, seed=32, stamp="20261214T080000Z")
     (running / "manifest.json").unlink()                     # still being recorded
+    torn = make_bundle(runs, "rover01", total_mb=0.1, seed=35, stamp="20261214T050000Z")
+    (torn / "upload.json").write_text("{")                   # unreadable state: reported, others go on
     tok = write_token_file(tmp_path / "token", "rover01")
     data = tmp_path / "data"
     with IngestProcess(data, write_tokens(tmp_path / "tokens.txt"), None, "--no-worker") as srv:
         BundleUploader(done, srv.url, TOKENS["rover01"]).upload()
         r = _cli(str(runs), "--pending", "--to", srv.url, "--token-file", str(tok), "--delete-after-confirm")
-        assert r.returncode == 0, r.stderr
+        assert r.returncode == 1 and f"{torn.name}/upload.json: unreadable upload state" in r.stderr
         assert f"delivered {todo.name}" in r.stdout and done.name not in r.stdout and running.name not in r.stdout
+        (torn / "upload.json").unlink()
         again = _cli(str(runs), "--pending", "--to", srv.url, "--token-file", str(tok))
-        assert again.returncode == 0 and "nothing to upload" in again.stdout
-    assert sorted(p.name for p in (data / "bundles").iterdir()) == [done.name, todo.name]
+        assert again.returncode == 0 and f"delivered {torn.name}" in again.stdout and todo.name not in again.stdout
+        third = _cli(str(runs), "--pending", "--to", srv.url, "--token-file", str(tok))
+        assert third.returncode == 0 and "nothing to upload" in third.stdout
+    assert sorted(p.name for p in (data / "bundles").iterdir()) == sorted([done.name, todo.name, torn.name])
     assert check_bundle(data / "bundles" / todo.name) == []
     # deleted locally only after confirmation; the receipt stays
     assert sorted(p.name for p in todo.iterdir()) == ["manifest.json", "upload.json"]

@@ -50,7 +50,11 @@ def pending_bundles(runs: Path) -> list[Path]:
     for d in sorted(p for p in runs.iterdir() if p.is_dir() and not p.name.startswith(".")):
         if not (d / MANIFEST).is_file():
             continue            # a run still being written, or never closed
-        st = load_state(d)
+        try:
+            st = load_state(d)
+        except RoverError:
+            out.append(d)       # upload_one reports it; the others still go
+            continue
         if st is None or not st.delivered:
             out.append(d)
     return out
@@ -98,12 +102,18 @@ def main(argv: list[str] | None = None) -> int:
                 return EX_TEMPFAIL
         else:
             bundles = [args.bundle]
-        for b in bundles:
-            upload_one(b, args, token)
     except RoverError as e:
         print(f"rover-upload: error: {e}", file=sys.stderr)
         return 1
-    return 0
+    failed = 0
+    for b in bundles:
+        try:
+            upload_one(b, args, token)
+        except RoverError as e:
+            # one bad bundle must not hold back the others of a --pending pass
+            print(f"rover-upload: error: {e}", file=sys.stderr)
+            failed += 1
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":
