@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+import os
 import queue
 import threading
 import time
@@ -20,6 +21,28 @@ from drivers.base import Frame, Odometry, Pose
 from rover.errors import VisionError
 
 log = logging.getLogger(__name__)
+
+# Vision threads run at this nice level (per thread on Linux): on a Pi's few cores, capture,
+# the motor heartbeat and the bundle writer get the CPU first; vision falls behind and drops.
+VISION_NICE = 10
+
+
+def _task_ids() -> set[int]:
+    try:
+        return {int(t) for t in os.listdir("/proc/self/task")}
+    except OSError:
+        return set()           # not Linux: no per-thread niceness
+
+
+def _renice(tids: set[int], nice: int) -> int:
+    done = 0
+    for tid in tids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+            done += 1
+        except OSError as e:    # thread already gone, or not allowed: vision just runs at our level
+            log.debug("renice of thread %d failed: %s", tid, e)
+    return done
 
 
 class FrameConsumer(Protocol):
@@ -47,7 +70,11 @@ def make_onboard_vision(cfg, bundle_dir: Path, camera_model, log_event: Callable
     """The on-board vision of the config (None when vision is disabled)."""
     if not cfg.vision.enabled:
         return None
-    return _onboard_module().OnboardVision(cfg, bundle_dir, camera_model, log_event, notify)
+    before = _task_ids()
+    consumer = _onboard_module().OnboardVision(cfg, bundle_dir, camera_model, log_event, notify)
+    # threads it started (detector, onnxruntime's pool) yield to capture as well
+    _renice(_task_ids() - before, VISION_NICE)
+    return consumer
 
 
 class VisionWorker:
@@ -89,6 +116,7 @@ class VisionWorker:
         return self._queue.qsize()
 
     def _run(self) -> None:
+        _renice({threading.get_native_id()}, VISION_NICE)
         while not self._stop.is_set():
             try:
                 item = self._queue.get(timeout=0.1)

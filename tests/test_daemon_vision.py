@@ -1,4 +1,5 @@
 """The capture -> vision hand-off: bounded, never blocking, drops counted; vision errors fault the daemon."""
+import os
 import threading
 import time
 
@@ -105,3 +106,20 @@ def test_run_with_real_onboard_stitching(tmp_path):
     assert "strip/strip.json" in man["files"]
     notes = [e for e in BundleReader(bundle).events() if e["event"] == "note"]
     assert any(e.get("message") == "strip closed" for e in notes)
+
+
+@pytest.mark.skipif(not hasattr(os, "setpriority") or not os.path.isdir("/proc/self/task"),
+                    reason="per-thread niceness is Linux-only")
+def test_vision_threads_yield_the_cpu_to_capture():
+    from rover.vision_worker import VISION_NICE
+    main_nice = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    consumer = GatedConsumer()
+    w = VisionWorker(consumer, maxsize=2)
+    w.submit(*_item(0))                       # the thread is running (niced itself first)
+    deadline = time.monotonic() + 2
+    while os.getpriority(os.PRIO_PROCESS, w._thread.native_id) != VISION_NICE and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert os.getpriority(os.PRIO_PROCESS, w._thread.native_id) == VISION_NICE
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == main_nice   # capture keeps its level
+    consumer.gate.set()
+    w.close()
