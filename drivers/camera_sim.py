@@ -183,5 +183,9 @@ class SimCamera(Camera):
         if self._closed:
             return
         self._closed = True
-        if self._truth is not None:
-            self._truth.close()
+        try:
+            if self._renderer is not None:
+                self._renderer.close()
+        finally:
+            if self._truth is not None:
+                self._truth.close()

@@ -11,6 +11,7 @@ being a fraction of a degree), applied in texture space so every row gets its ow
 from __future__ import annotations
 
 import math
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -58,9 +59,12 @@ class _Window:
 class GroundRenderer:
     """Noise-free optical image of the road (texture, blur, vignetting) for a camera pose."""
 
-    def __init__(self, model: CameraModel, road: VirtualRoad):
+    def __init__(self, model: CameraModel, road: VirtualRoad, prefetch: bool = True):
         self.model = model
         self.road = road
+        # builds the next window (and its road section) while frames render from the current one
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="sim-road-prefetch") if prefetch else None
+        self._next: Future | None = None
         w, h = model.width, model.height
         rays = model.pixel_rays()
         self._n = np.ascontiguousarray((rays[..., :2] / rays[..., 2:3]).reshape(-1, 1, 2).astype(np.float32))
@@ -144,13 +148,30 @@ class GroundRenderer:
         wnd = self._window
         bq = round(blur_px * 4) / 4
         if wnd is None or not wnd.covers(k0, k1, r0, r1) or wnd.blur_px != bq:
-            # one section of look-ahead, so a forward drive rebuilds once per section; rows on a
-            # 64-row grid with a margin, so lateral wander does not rebuild
-            q = 64
-            r0q = max(0, (r0 - q) // q * q)
-            r1q = min(road.rows, -(-(r1 + q) // q) * q)
-            wnd = self._window = _Window(road, k0, min(k1 + 1, road.n_sections - 1), r0q, r1q, bq)
+            nxt, self._next = self._next, None
+            if nxt is not None and nxt.exception() is None:   # started a metre ago: normally done
+                cand = nxt.result()
+                if cand.covers(k0, k1, r0, r1) and cand.blur_px == bq:
+                    wnd = cand
+            # a failed prefetch is rebuilt below, where the same failure raises in the caller
+            if wnd is self._window:
+                # one section of look-ahead, so a forward drive changes window once per section;
+                # rows on a 64-row grid with a margin, so lateral wander does not rebuild
+                q = 64
+                r0q = max(0, (r0 - q) // q * q)
+                r1q = min(road.rows, -(-(r1 + q) // q) * q)
+                wnd = _Window(road, k0, min(k1 + 1, road.n_sections - 1), r0q, r1q, bq)
+            self._window = wnd
+        if self._pool is not None and self._next is None and wnd.k1 + 1 < road.n_sections:
+            self._next = self._pool.submit(_Window, road, wnd.k0 + 1, wnd.k1 + 1, wnd.row0, wnd.row1, wnd.blur_px)
         return wnd
+
+    def close(self) -> None:
+        """Stop the prefetch thread (waits for a window being built)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        self._next = None
 
     def render(self, pose: CameraPose, speed_mps: float = 0.0, exposure_s: float = 0.0,
                motion_blur: bool = True) -> np.ndarray:

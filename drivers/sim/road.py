@@ -154,7 +154,8 @@ class VirtualRoad:
                                                    self.x_end_m, c.width_m, tuple(c.crack_width_mm))
         self._markers: list[tuple[float, float, float, tuple[int, int, int]]] = []
         self._cache: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
-        self._lock = threading.RLock()      # the renderer and the truth exporter share sections
+        self._lock = threading.RLock()      # renderer, prefetcher and truth exporter share sections
+        self._building: dict[int, threading.Event] = {}
 
     # ---- mapping ---------------------------------------------------------
     def column_of(self, x_m: float) -> int:
@@ -195,11 +196,26 @@ class VirtualRoad:
             if hit is not None:
                 self._cache.move_to_end(k)
                 return hit
+            done = self._building.get(k)
+            mine = done is None
+            if mine:
+                done = self._building[k] = threading.Event()
+        if not mine:                      # another thread is building it: wait, do not duplicate
+            done.wait()
+            return self.section(k)
+        # built outside the lock: the renderer keeps using cached sections meanwhile
+        out = None
+        try:
             out = self._build_section(k)
-            self._cache[k] = out
-            while len(self._cache) > self.CACHE_SECTIONS:
-                self._cache.popitem(last=False)
-            return out
+        finally:
+            with self._lock:
+                if out is not None:
+                    self._cache[k] = out
+                    while len(self._cache) > self.CACHE_SECTIONS:
+                        self._cache.popitem(last=False)
+                del self._building[k]
+            done.set()
+        return out
 
     def texture(self, x0_m: float, x1_m: float) -> tuple[np.ndarray, np.ndarray]:
         """Texture and crack mask of the stretch [x0_m, x1_m] (see the module doc for the grid)."""
