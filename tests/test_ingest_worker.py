@@ -85,3 +85,20 @@ def test_missing_hfr_command_is_a_failed_job_not_a_dead_worker(tmp_path):
         [entry] = _wait_hfr(srv, "rover01", 1)
     assert entry["hfr"]["state"] == "failed" and entry["hfr"]["rc"] == 127
     assert "cannot start" in (data / "logs" / f"{bundle.name}.hfr.log").read_text()
+
+
+def test_a_dead_worker_is_started_again(tmp_path):
+    import os
+    import signal
+    script = tmp_path / "hfr_script.py"
+    script.write_text(HFR_SCRIPT)
+    bundle = make_bundle(tmp_path, "rover01", total_mb=0.1, seed=26)
+    with IngestProcess(tmp_path / "data", write_tokens(tmp_path / "tokens.txt"), None,
+                       "--hfr-command", f"{sys.executable} {script}") as srv:
+        children = f"/proc/{srv.proc.pid}/task/{srv.proc.pid}/children"
+        [pid] = [int(x) for x in open(children).read().split()]
+        assert "rover.upload.worker" in open(f"/proc/{pid}/cmdline").read()
+        os.kill(pid, signal.SIGKILL)                # the worker (our server's child) crashes
+        BundleUploader(bundle, srv.url, TOKENS["rover01"]).upload()
+        [entry] = _wait_hfr(srv, "rover01", 1)
+    assert entry["hfr"]["state"] == "done"

@@ -24,6 +24,10 @@ from rover.upload.server import IngestConfig, IngestServer
 from rover.upload.tokens import TokenStore
 
 
+log = logging.getLogger("rover.ingest")
+WORKER_CHECK_S = 2.0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="rover-ingest", description=__doc__.split("\n")[0].strip("`"))
     ap.add_argument("--config", help="YAML file with the same keys as the options")
@@ -58,7 +62,11 @@ def start_worker(cfg: IngestConfig) -> subprocess.Popen:
 
 
 async def serve(cfg: IngestConfig, tokens: TokenStore) -> None:
-    server = IngestServer(cfg, tokens)
+    with IngestServer(cfg, tokens) as server:
+        await _serve(server, cfg)
+
+
+async def _serve(server: IngestServer, cfg: IngestConfig) -> None:
     runner = web.AppRunner(server.app(), access_log=None)
     worker = None
     try:
@@ -73,10 +81,16 @@ async def serve(cfg: IngestConfig, tokens: TokenStore) -> None:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, stop.set)
-        await stop.wait()
+        while not stop.is_set():
+            try:
+                await asyncio.wait_for(stop.wait(), WORKER_CHECK_S)
+            except asyncio.TimeoutError:
+                if worker is not None and worker.poll() is not None:
+                    # the queue is in SQLite: a fresh worker carries on where this one died
+                    log.warning("rover-hfr worker exited with %s; starting it again", worker.returncode)
+                    worker = start_worker(cfg)
     finally:
         await runner.cleanup()
-        server.close()
         if worker is not None:
             worker.terminate()
             try:

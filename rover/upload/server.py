@@ -36,6 +36,7 @@ from rover.upload.tokens import TokenStore
 log = logging.getLogger("rover.ingest")
 
 MB = 1 << 20
+REAPER = web.AppKey("reaper", asyncio.Task)
 READ_STALL_S = 30.0       # a PATCH body that stops flowing this long is dropped (and cut back)
 
 
@@ -72,6 +73,12 @@ class IngestServer:
 
     def close(self) -> None:
         self.db.close()
+
+    def __enter__(self) -> "IngestServer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def _reconcile(self) -> None:
         """Record bundles published just before a crash that did not reach the database."""
@@ -110,10 +117,10 @@ class IngestServer:
                 n = self.store.expire()
                 if n:
                     log.info("removed %d expired partial upload(s)", n)
-        app["reaper"] = asyncio.create_task(reap())
+        app[REAPER] = asyncio.create_task(reap())
 
     async def _stop_reaper(self, app: web.Application) -> None:
-        app["reaper"].cancel()
+        app[REAPER].cancel()
 
     @web.middleware
     async def _middleware(self, request: web.Request, handler) -> web.StreamResponse:
