@@ -271,3 +271,17 @@ def test_steep_tilt_sees_the_sky_above_the_horizon(road):
     top = img[:5].reshape(-1, 3)
     assert (top == (205, 200, 190)).all(axis=1).mean() > 0.9           # sky at the top
     assert not (img[-5:].reshape(-1, 3) == (205, 200, 190)).all(axis=1).any()
+
+
+def test_prefetched_windows_render_the_same_frames(road):
+    model = CameraModel.default(160, 120)
+    a = GroundRenderer(model, road, prefetch=True)
+    b = GroundRenderer(model, road, prefetch=False)
+    try:
+        for i in range(12):                                   # 2.4 m: crosses window changes
+            pose = CameraPose(0.2 * i, 0.01, 0.6, 0.002, 30.0)
+            assert np.array_equal(a.render(pose, 0.5, 0.002), b.render(pose, 0.5, 0.002))
+        assert a._next is not None                            # the next window is on its way
+    finally:
+        a.close()
+    assert a._pool is None and a._next is None
