@@ -139,7 +139,7 @@ class StitchConfig:
     paint_far_m: float = opt(0.40, min=0.05, max=5.0, help="...to this one (best-resolved part of the footprint), m")
     enhance_sigma_px: float = opt(0.8, min=0.0, max=5.0, help="Gaussian smoothing of each frame, px")
     enhance_sharpen: float = opt(0.5, min=0.0, max=5.0, help="weight of the Laplacian sharpening term")
-    register_scale: float = opt(0.5, min=0.1, max=1.0, help="SIFT runs on the bird's-eye view resized by this factor")
+    register_scale: float = opt(0.4, min=0.1, max=1.0, help="SIFT runs on the bird's-eye view resized by this factor")
     sift_features: int = opt(500, min=50, max=5000, help="SIFT keypoints per frame")
     keyframe_m: float = opt(0.2, min=0.0, max=2.0, help="frames register to a keyframe until it lies this far behind (fewer links in the chain = less drift)")
     min_inliers: int = opt(20, min=6, max=1000, help="fewer RANSAC inliers = rejected registration, odometry used")

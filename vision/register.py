@@ -20,7 +20,7 @@ from rover.errors import VisionError
 
 @dataclass(frozen=True)
 class RegisterParams:
-    scale: float = 0.5                # SIFT runs on the BEV resized by this factor
+    scale: float = 0.4                # SIFT runs on the BEV resized by this factor
     n_features: int = 500
     contrast_threshold: float = 0.02
     ratio: float = 0.8                # Lowe's ratio test

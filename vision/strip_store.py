@@ -238,8 +238,9 @@ class StripStore:
                 continue
             tile = self._load_tile((tu, tv), create=True)
             sub = tile[b0 - tv * T:b1 - tv * T, a0 - tu * T:a1 - tu * T]
-            sub[m, :3] = bgr[b0 - v0:b1 - v0, a0 - u0:a1 - u0][m]
-            sub[m, 3] = 255
+            # masked copies in place (boolean fancy indexing would build temporaries)
+            np.copyto(sub[:, :, :3], bgr[b0 - v0:b1 - v0, a0 - u0:a1 - u0], where=m[:, :, None])
+            np.copyto(sub[:, :, 3], np.uint8(255), where=m)
             self._dirty.add((tu, tv))
         e = self._extent
         self._extent = (u0, v0, u1, v1) if e is None else (min(e[0], u0), min(e[1], v0), max(e[2], u1), max(e[3], v1))
