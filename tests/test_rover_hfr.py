@@ -164,3 +164,20 @@ def test_cli_exit_codes(tmp_path, capsys):
     bad.write_text("morphology:\n  kk: 1\n")
     assert H.main([str(b), "--quiet", "--config", str(bad)]) == 1
     assert "morphology.kk" in capsys.readouterr().err
+
+
+def test_simulated_bundle_without_strip_is_stitched_first(tmp_path):
+    """A real (simulated) minimal bundle: rover-hfr runs the stitcher, says so, finds the crack."""
+    from drivers.sim.offline import render_bundle
+    from rover.config import load_config
+    cfg = load_config(None, {"sim": {"road": {"length_m": 3.0}}, "camera": {"fps": 5.0}})
+    b = render_bundle(cfg, tmp_path / "20261214T060000Z_sim01", 0.8)
+    msgs = []
+    res = H.run_hfr(b, H.HfrOptions(variant="hfr-only", progress=False), say=msgs.append)
+    assert any("running `rover stitch" in m for m in msgs)
+    assert (b / "strip" / "strip.json").exists() and res.tiles > 0
+    assert len(res.cracks) >= 1                       # the simulator puts a crack in the first metre
+    geo, met = _load(b)
+    xs = [pt[0] for f in geo["features"] if f["properties"]["kind"] == "crack"
+          for poly in f["geometry"]["coordinates"] for ring in poly for pt in ring]
+    assert -0.5 < min(xs) and max(xs) < 2.0           # in the run frame, where the drive was

@@ -68,7 +68,8 @@ def _open_strip(bundle: Path, opts: HfrOptions, say: Callable[[str], None], note
             say(f"stitching failed: {e}")
             return None
     try:
-        return StripStore.open(bundle)
+        # a window spans 3 x 3 tiles; keep a few columns of them
+        return StripStore.open(bundle, cache_tiles=16)
     except BundleError as e:
         notes.append(str(e))
         say(str(e))
