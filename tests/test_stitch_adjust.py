@@ -1,0 +1,58 @@
+"""Windowed bundle adjustment and the scale fusion, on synthetic chains with known answers."""
+import math
+
+import numpy as np
+import pytest
+
+from vision.bundle_adjust import Link, adjust_window, pose_to_matrix
+from vision.georef import fuse_scale, path_length
+
+
+def _chain(n, rng, noise_px):
+    true = [pose_to_matrix(np.array([0.0005 * k, 50.0 * k, 0.2 * k])) for k in range(n)]
+    pts = rng.uniform(0, 500, (60, 2))
+    links = []
+    for i in range(1, n):
+        for j in (i - 1, i - 2):
+            if j < 0:
+                continue
+            w = np.c_[pts, np.ones(len(pts))] @ true[i].T
+            b = (np.linalg.inv(true[j]) @ w.T).T[:, :2]
+            links.append(Link(i, j, pts + rng.normal(0, noise_px, pts.shape), b + rng.normal(0, noise_px, pts.shape)))
+    return true, links
+
+
+def test_adjustment_pulls_a_perturbed_window_onto_the_truth():
+    rng = np.random.default_rng(0)
+    true, links = _chain(8, rng, 0.2)
+    start = [true[0]] + [pose_to_matrix(np.array([0.0005 * k + 0.003, 50.0 * k + 4, 0.2 * k - 3])) for k in range(1, 8)]
+    out = adjust_window(start, np.arange(8) * 0.1, links, smoothness=0.05)
+    assert np.allclose(out[0], true[0])                       # the oldest pose stays fixed
+    err = max(np.abs(o[:2, 2] - t[:2, 2]).max() for o, t in zip(out, true))
+    assert err < 0.3
+    before = max(np.abs(s[:2, 2] - t[:2, 2]).max() for s, t in zip(start, true))
+    assert before > 3
+
+
+def test_smoothness_damps_one_bad_pose_without_links():
+    rng = np.random.default_rng(1)
+    true, links = _chain(6, rng, 0.0)
+    links = [lk for lk in links if 3 not in (lk.i, lk.j)]    # frame 3 has no measurement at all
+    start = [t.copy() for t in true]
+    start[3] = pose_to_matrix(np.array([0.0015, 150.0 + 12, 0.6 - 5]))
+    out = adjust_window(start, np.arange(6) * 0.1, links, smoothness=1.0)
+    assert abs(out[3][0, 2] - true[3][0, 2]) < 1.0 and abs(out[3][1, 2] - true[3][1, 2]) < 1.0
+
+
+def test_scale_fusion_weights_by_uncertainty():
+    # odometry says 1.5 % longer than the strip; odometry sigma 1.5 %, bird's-eye sigma 0.3 %
+    est = fuse_scale(30.0, 30.45, 0.015, 0.003)
+    w = (1 / 0.015 ** 2) / (1 / 0.015 ** 2 + 1 / 0.003 ** 2)
+    assert est.odometry_weight == pytest.approx(w)
+    assert est.scale == pytest.approx(math.exp(w * math.log(30.45 / 30.0)))
+    assert 1.0 < est.scale < 1.001
+    # equal trust: halfway (in log scale)
+    assert fuse_scale(10.0, 10.2, 0.01, 0.01).scale == pytest.approx(math.sqrt(1.02))
+    # too short to tell
+    assert fuse_scale(0.2, 0.3, 0.015, 0.003).scale == 1.0
+    assert path_length(np.array([[0, 0], [3, 4], [3, 5]])) == pytest.approx(6.0)
