@@ -6,7 +6,7 @@ import pytest
 from daemon_support import DaemonThread, NotifySocket, fast_config
 from rover.bundle import BundleReader, check_bundle
 from rover.daemon import Daemon
-from rover.errors import CameraError, ConfigError, HardwareError, SerialLinkError
+from rover.errors import CameraError, CameraStallError, ConfigError, HardwareError, SerialLinkError
 
 
 def _recorded(tmp_path):
@@ -19,20 +19,21 @@ def _recorded(tmp_path):
     return dt.daemon.bundles[0]
 
 
-def test_replay_camera_feeds_a_run(tmp_path):
+def test_replay_camera_feeds_a_run_until_the_recording_ends(tmp_path):
     src = _recorded(tmp_path)
     n_src = len(BundleReader(src).frames())
-    cfg = fast_config(tmp_path, camera={"backend": "replay", "replay_bundle": str(src), "stall_timeout_s": 2.0},
-                      run={"distance_m": 0.5, "speed_mps": 1.0})
-    with DaemonThread(cfg, exit_after_runs=1) as dt:
-        dt.hw.sim.button.tap(0.1)
+    cfg = fast_config(tmp_path, camera={"backend": "replay", "replay_bundle": str(src), "stall_timeout_s": 0.5},
+                      run={"autostart": True, "speed_mps": 1.0})
+    with DaemonThread(cfg) as dt:
         dt.join()
-    assert dt.error is None, dt.error
+    # the end of a recording is a camera that delivers nothing more: a stall, faulted and closed
+    assert isinstance(dt.error, CameraStallError) and "end of recording" in str(dt.error)
     out = dt.daemon.bundles[0]
     assert check_bundle(out) == []
     frames = BundleReader(out).frames()
     assert 0 < len(frames) <= n_src
     assert BundleReader(out).camera().width == BundleReader(src).camera().width
+    assert BundleReader(out).manifest()["stop_reason"].startswith("fault: CameraStallError")
 
 
 def test_sim_camera_needs_the_sim_vehicle(tmp_path):
