@@ -40,7 +40,7 @@ def coarse_seed(truth: np.ndarray, grow_px: int = 4, gap=(140, 175)) -> np.ndarr
 
 
 def make_bundle(root, length_px: int = 900, width_px: int = 300, tile_px: int = 256, crack: bool = True,
-                detections: bool = True, crack_width_px: int = 3, seed: int = 0):
+                detections: bool = True, crack_width_px: int = 3, seed: int = 0, rle: bool = False):
     """A minimal bundle plus a strip (tiles through StripStore) with one long crack.
 
     The crack runs along chainage across several tiles; ``detections.jsonl`` holds coarse
@@ -77,7 +77,13 @@ def make_bundle(root, length_px: int = 900, width_px: int = 300, tile_px: int = 
             cs, _ = cv2.findContours(part.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
             for c in cs:
                 x, y, w, h = cv2.boundingRect(c)
-                lines.append(json.dumps({"event": "detection", "bbox": [x, y, x + w, y + h], "confidence": 0.8,
-                                         "mask": {"polygon": c.reshape(-1, 2).tolist()}}))
+                if rle:   # exactly what the on-board worker writes
+                    from vision.detect_worker import rle_encode
+                    crop = part[y:y + h, x:x + w]
+                    lines.append(json.dumps({"crack_id": 1, "bbox_px": [x, y, x + w, y + h], "confidence": 0.8,
+                                             "mask": {"format": "rle", "size": [h, w], "counts": rle_encode(crop)}}))
+                else:
+                    lines.append(json.dumps({"event": "detection", "bbox": [x, y, x + w, y + h], "confidence": 0.8,
+                                             "mask": {"polygon": c.reshape(-1, 2).tolist()}}))
         (b / "detections.jsonl").write_text("\n".join(lines) + ("\n" if lines else ""))
     return b, truth

@@ -47,6 +47,14 @@ def test_crack_crossing_tiles_stays_one_crack_and_is_measured(tmp_path):
     assert met["run"]["sci"] == pytest.approx(1.0)
 
 
+def test_reads_the_on_board_workers_rle_records(tmp_path):
+    b, truth = make_bundle(tmp_path / "run", length_px=600, rle=True)
+    assert '"format": "rle"' in (b / "detections.jsonl").read_text()
+    res = H.run_hfr(b, OPTS, say=lambda m: None)
+    assert len(res.cracks) == 1 and not any("unreadable line" in n for n in res.notes)
+    assert res.cracks[0].length_px == pytest.approx(M.measure_crack(truth).length_px, rel=0.05)
+
+
 def test_mask_tiles_align_with_strip_tiles(tmp_path):
     b, truth = make_bundle(tmp_path / "run", length_px=600, tile_px=256)
     H.run_hfr(b, OPTS, say=lambda m: None)

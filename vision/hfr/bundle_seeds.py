@@ -35,9 +35,9 @@ def _decode_mask(rec: dict, bbox: tuple[int, int, int, int]) -> np.ndarray:
     u0, v0, u1, v1 = bbox
     h, w = v1 - v0, u1 - u0
     m = rec.get("mask", rec)
-    if isinstance(m, dict) and "rle" in m:
-        # run lengths over the bbox, row-major, starting with a run of zeros
-        counts = np.asarray(m["rle"], np.int64)
+    if isinstance(m, dict) and ("rle" in m or m.get("format") == "rle"):
+        # run lengths over the bbox, row-major, starting with a run of zeros (vision.detect_worker)
+        counts = np.asarray(m["counts"] if "counts" in m else m["rle"], np.int64)
         vals = np.zeros(counts.size, np.uint8)
         vals[1::2] = 1
         flat = np.repeat(vals, counts)
