@@ -70,7 +70,7 @@ class _AppendLog:
         data = line.encode()
         n = os.write(self.fd, data)
         if n != len(data):     # only on a full disk: the short tail is a torn line
-            raise DiskFullError(f"{self.path}: short write ({n} of {len(data)} bytes)")
+            raise DiskFullError(f"{self.path}: no space left on device (short write, {n} of {len(data)} bytes)")
         self.bytes += n
 
     def sync(self) -> None:

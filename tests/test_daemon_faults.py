@@ -164,3 +164,28 @@ def test_rover_run_exits_non_zero_on_a_fault_and_zero_on_sigterm(tmp_path):
     (bundle,) = (tmp_path / "b").iterdir()
     assert check_bundle(bundle) == []
     assert BundleReader(bundle).manifest()["stop_reason"] == "SIGTERM"
+
+
+def test_enospc_mid_frame_is_a_disk_full_fault_and_repair_works_once_there_is_room(tmp_path):
+    mnt = tmp_path / "full"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)], capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tiny filesystem here: {r.stderr.strip()}")
+    try:
+        cfg = fast_config(tmp_path, run={"out_dir": str(mnt / "runs"), "min_free_mb": 0.0},
+                          camera={"width": 320, "height": 240, "jpeg_quality": 100})
+        with DaemonThread(cfg) as dt:
+            bundle = _start_run(dt, min_frames=1)
+            dt.join(60)
+        assert isinstance(dt.error, DiskFullError) and "no space left" in str(dt.error)
+        rd = BundleReader(bundle)                   # readable as it is, every listed frame whole
+        frames = rd.frames()
+        assert frames and all(rd.read_image(f) is not None for f in frames)
+        subprocess.run(["mount", "-o", "remount,size=8m", str(mnt)], check=True, capture_output=True)
+        from rover.bundle_repair import repair_bundle
+        repair_bundle(bundle)
+        assert check_bundle(bundle) == []
+        assert len(BundleReader(bundle).frames()) == len(frames)
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
