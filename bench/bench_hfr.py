@@ -161,6 +161,50 @@ def strip_pixel_scores(b: Path, store, truth) -> dict:
             "recall": round(exact.recall, 3), "f1_tol2": round(tol.f1, 3)}
 
 
+def synthetic_strip_bundle(root: Path, length_m: float, width_px: int = 600) -> Path:
+    """A bundle whose strip (1 mm/px, 1024 px tiles) carries one winding crack along its length."""
+    from tests.hfr_synth import road
+    from vision.camera_model import CameraModel
+    from vision.strip_store import RunMapping, StripStore
+    b = root
+    (b / "frames").mkdir(parents=True)
+    (b / "frames.csv").write_text("index,t_ns,file\n")
+    (b / "speed.csv").write_text("t_ns,speed_mps,distance_m\n")
+    CameraModel.default().save(b / "camera.yaml")
+    n = int(length_m * 1000)
+    with StripStore.create(b, 1.0, 1024) as store:
+        store.set_mapping(RunMapping.uniform(1.0, 1.0, n))
+        for u0 in range(0, n, 2048):
+            w = min(2048, n - u0)
+            g = road(width_px, w, seed=u0)
+            m = np.zeros((width_px, w), np.uint8)
+            xs = np.arange(w)
+            ys = (width_px / 2 + 40 * np.sin((xs + u0) / 300.0)).astype(np.int32)
+            cv2.polylines(m, [np.stack([xs, ys], 1).reshape(-1, 1, 2)], False, 255, 3)
+            g = np.clip(g - 60 * cv2.GaussianBlur(m.astype(np.float32) / 255, (0, 0), 0.6), 0, 255).astype(np.uint8)
+            store.write_region(u0, 0, cv2.cvtColor(g, cv2.COLOR_GRAY2BGR), np.ones((width_px, w), bool))
+    return b
+
+
+def memory_runs(lengths_m: list[float]) -> list[dict]:
+    """Peak RSS of rover-hfr (a child process) on synthetic strips of growing length."""
+    import resource
+    import subprocess
+    out = []
+    for L in lengths_m:
+        with tempfile.TemporaryDirectory() as tmp:
+            b = synthetic_strip_bundle(Path(tmp) / "run", L)
+            code = ("import resource, sys; from tools.hfr import main; rc = main([sys.argv[1], '--quiet', '--variant', 'hfr-only']);"
+                    "print('PEAK_KB', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)")
+            t0 = time.perf_counter()
+            r = subprocess.run([sys.executable, "-c", code, str(b)], capture_output=True, text=True, check=True)
+            peak = int(r.stdout.split("PEAK_KB")[-1].split()[0])
+            met = json.loads((b / "hfr" / "metrics.json").read_text())
+            out.append({"length_m": L, "peak_rss_mb": round(peak / 1024, 1), "seconds": round(time.perf_counter() - t0, 1),
+                        "tiles": met["tiles"], "cracks": met["run"]["count"], "total_length_m": met["run"]["total_length_m"]})
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", type=Path, default=Path("../shared/data/cfd"))
@@ -168,19 +212,26 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", default="yolo", choices=("yolo", "coarse-truth"))
     ap.add_argument("--sim", type=float, default=0.0, help="also a simulated drive of this many metres")
     ap.add_argument("--sim-variant", default="yolo+hfr", help="rover-hfr variant on the simulated run")
+    ap.add_argument("--memory", default="", help="comma-separated strip lengths (m) for the peak-RSS runs")
+    ap.add_argument("--no-photos", action="store_true", help="skip the photograph accuracy part")
     a = ap.parse_args(argv)
     import onnxruntime  # noqa: F401  (fail early if missing)
     cv2.setNumThreads(1)
     cfg = load_hfr_config()
     res = {"seeds": a.seeds, "k1": cfg.morphology.k1, "k2": cfg.morphology.k2}
-    res.update(photo_accuracy(a.data, val_stems(a.split), a.seeds, cfg))
-    print("| variant | P | R | F1 | IoU | P@2px | R@2px | F1@2px | IoU@2px | clDice | states |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    for n, r in res["variants"].items():
-        print(f"| {n} | {r['precision']:.3f} | {r['recall']:.3f} | {r['f1']:.3f} | {r['iou']:.3f} | "
-              f"{r['precision_tol2']:.3f} | {r['recall_tol2']:.3f} | {r['f1_tol2']:.3f} | {r['iou_tol2']:.3f} | "
-              f"{r['cldice']:.3f} | {r['states']} |")
-    print("speed:", res["speed"])
+    if not a.no_photos:
+        res.update(photo_accuracy(a.data, val_stems(a.split), a.seeds, cfg))
+        print("| variant | P | R | F1 | IoU | P@2px | R@2px | F1@2px | IoU@2px | clDice | states |")
+        print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+        for n, r in res["variants"].items():
+            print(f"| {n} | {r['precision']:.3f} | {r['recall']:.3f} | {r['f1']:.3f} | {r['iou']:.3f} | "
+                  f"{r['precision_tol2']:.3f} | {r['recall_tol2']:.3f} | {r['f1_tol2']:.3f} | {r['iou_tol2']:.3f} | "
+                  f"{r['cldice']:.3f} | {r['states']} |")
+        print("speed:", res["speed"])
+    if a.memory:
+        res["memory"] = memory_runs([float(v) for v in a.memory.split(",")])
+        for row in res["memory"]:
+            print("memory:", row)
     if a.sim > 0:
         res["sim"] = sim_run(a.sim, a.sim_variant)
         print("sim:", res["sim"])

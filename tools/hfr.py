@@ -69,7 +69,7 @@ def _open_strip(bundle: Path, opts: HfrOptions, say: Callable[[str], None], note
             return None
     try:
         # a window spans 3 x 3 tiles; keep a few columns of them
-        return StripStore.open(bundle, cache_tiles=16)
+        return StripStore.open(bundle, cache_tiles=12)
     except BundleError as e:
         notes.append(str(e))
         say(str(e))
