@@ -9,6 +9,7 @@ Measured in the same run:
   motion blur) and the full ``SimCamera.capture`` (plus vibration, exposure, noise);
 * section generation and window rebuild costs (amortised over the frames that use them);
 * peak RSS after driving ``--distance`` m on a virtual clock against after the first 10 m;
+* capture latency p50/p99/max with the background prefetch of windows and sections off and on;
 * ``render_bundle`` throughput over ``--offline-m`` m (frames, JPEG writes, ground truth).
 """
 from __future__ import annotations
@@ -45,6 +46,32 @@ def naive_render(rays: np.ndarray, road: VirtualRoad, tex: np.ndarray, col0: int
     return cv2.remap(tex, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
 
 
+def capture_latency(cfg, road_cfg, prefetch: bool, frames: int) -> np.ndarray:
+    """Per-capture wall times (ms) over a drive on a virtual clock, 30 ms of other work per frame."""
+    import drivers.sim.render as render_mod
+    init = render_mod.GroundRenderer.__init__
+
+    def patched(self, model, road, prefetch_=True):
+        init(self, model, road, prefetch)
+    render_mod.GroundRenderer.__init__ = patched
+    try:
+        clock = VirtualClock()
+        vehicle = SimVehicle(cfg.sim.motor, clock=clock, max_length_m=cfg.sim.road.length_m)
+        out = []
+        with SimCamera(cfg, vehicle, clock=clock, pace=False, road=VirtualRoad(road_cfg)) as cam:
+            cam.start()
+            vehicle.command_speed(0.5)
+            for _ in range(frames):
+                clock.t_ns += int(1e9 / cfg.camera.fps)
+                t = time.perf_counter()
+                cam.capture(1.0)
+                out.append(time.perf_counter() - t)
+                time.sleep(0.03)                 # the daemon's own work between frames
+        return np.array(out[10:]) * 1000
+    finally:
+        render_mod.GroundRenderer.__init__ = init
+
+
 def ms(fn, n: int) -> float:
     fn()
     t = time.perf_counter()
@@ -62,6 +89,7 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--distance", type=float, default=30.0)
     ap.add_argument("--offline-m", type=float, default=5.0)
+    ap.add_argument("--latency-frames", type=int, default=200)
     args = ap.parse_args()
     cv2.setNumThreads(1)                                      # "on one core"
     cfg = load_config(None, {"sim": {"road": {"length_m": args.distance + 5}}})
@@ -114,6 +142,11 @@ def main() -> int:
     print(f"render window rebuild (concat + blur + pyramid):    {t_window:7.1f} ms (once per metre)")
     print(f"JPEG encode q92 (for reference):                    {t_jpeg:7.2f} ms/frame")
     print(f"peak RSS after 10 m: {rss10:.0f} MB, after {args.distance:.0f} m: {rss_end:.0f} MB")
+    for prefetch in (False, True):
+        lat = capture_latency(cfg, cfg.sim.road, prefetch, args.latency_frames)
+        p50, p99, mx = np.percentile(lat, [50, 99, 100])
+        print(f"capture latency, prefetch {'on ' if prefetch else 'off'} ({len(lat)} frames): "
+              f"p50 {p50:6.1f}  p99 {p99:7.1f}  max {mx:7.1f} ms")
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
         b = render_bundle(cfg, Path(tmp) / "b", args.offline_m)
