@@ -67,7 +67,7 @@ vision:
     paint_far_m: 0.4  # ...to this one (best-resolved part of the footprint), m (range [0.05, 5.0])
     enhance_sigma_px: 0.8  # Gaussian smoothing of each frame, px (range [0.0, 5.0])
     enhance_sharpen: 0.5  # weight of the Laplacian sharpening term (range [0.0, 5.0])
-    register_scale: 0.5  # SIFT runs on the bird's-eye view resized by this factor (range [0.1, 1.0])
+    register_scale: 0.4  # SIFT runs on the bird's-eye view resized by this factor (range [0.1, 1.0])
     sift_features: 500  # SIFT keypoints per frame (range [50, 5000])
     keyframe_m: 0.2  # frames register to a keyframe until it lies this far behind (fewer links in the chain = less drift) (range [0.0, 2.0])
     min_inliers: 20  # fewer RANSAC inliers = rejected registration, odometry used (range [6, 1000])
