@@ -38,13 +38,15 @@ SECTION_M = 1.0
 SHIPPED_PHOTOS = Path(__file__).resolve().parent / "photos" / "images"
 ROAD_MEAN_DN = 128.0            # brightness every photo is matched to
 ROAD_STD_DN = 14.0
+STRIP_ROWS = 512                # sections are generated in strips of rows (bounded temporaries)
+STRIP_MARGIN = 8                # rows of overlap for the crack halo blur
 
 
 @dataclass
 class _Photo:
-    clean: np.ndarray           # float32 BGR, flattened and brightness matched, crack inpainted
+    clean: np.ndarray           # uint8 BGR, flattened and brightness matched, crack inpainted
     cracked: np.ndarray         # same, with the real crack
-    mask: np.ndarray            # float32 0..1 crack mask
+    mask: np.ndarray            # uint8 0/1 crack mask
 
 
 def _load_photos(photos_dir: Path, scale: float) -> list[_Photo]:
@@ -95,7 +97,8 @@ def _read_photos(photos_dir: Path, scale: float) -> list[_Photo]:
             m = (m >= 0.35).astype(np.float32)   # keep thin cracks after shrinking
         else:
             m = crack.astype(np.float32)
-        out.append(_Photo(norm[0], norm[1], m))
+        # kept as uint8: a quarter of the memory, and tiles are weighted into float anyway
+        out.append(_Photo(*(cv2.convertScaleAbs(x) for x in norm), m.astype(np.uint8)))
     return out
 
 
@@ -251,16 +254,33 @@ class VirtualRoad:
         return _dihedral(src[sl], k), mask, jitter
 
     def _build_section(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        n, rows, P, T = self.section_cols, self.rows, self.pitch_px, self.tile_px
+        n, rows = self.section_cols, self.rows
+        bgr = np.empty((rows, n, 3), np.uint8)
+        mask = np.empty((rows, n), bool)
+        # in strips of rows: the float temporaries of a whole 3 m section would be ~120 MB
+        for s0 in range(0, rows, STRIP_ROWS):
+            s1 = min(s0 + STRIP_ROWS, rows)
+            bgr[s0:s1], mask[s0:s1] = self._build_strip(k, s0, s1)
         c_lo = k * n
-        acc = np.zeros((rows, n, 3), np.float32)
-        macc = np.zeros((rows, n), np.float32)
-        wsum = np.zeros((rows, n), np.float32)
+        for (mx, my, rad, col) in self._markers:
+            uv = self.ground_to_texture_px(np.array([[mx, my]]))[0] - (c_lo, 0)
+            if -rad / self.r_m - 2 < uv[0] < n + rad / self.r_m + 2:
+                cv2.circle(bgr, (int(round(uv[0] * 16)), int(round(uv[1] * 16))), int(round(rad / self.r_m * 16)),
+                           col, -1, cv2.LINE_AA, 4)
+        return bgr, mask
+
+    def _build_strip(self, k: int, s0: int, s1: int) -> tuple[np.ndarray, np.ndarray]:
+        """Rows s0..s1 of section k."""
+        n, P, T = self.section_cols, self.pitch_px, self.tile_px
+        c_lo, h = k * n, s1 - s0
+        acc = np.zeros((h, n, 3), np.float32)
+        macc = np.zeros((h, n), np.float32)
+        wsum = np.zeros((h, n), np.float32)
         for i in range(max(0, (c_lo - T) // P), (c_lo + n) // P + 1):
-            for j in range(0, rows // P + 1):
-                a0, b0 = i * P - c_lo, j * P       # tile origin in section pixels
+            for j in range(max(0, (s0 - T) // P), s1 // P + 1):
+                a0, b0 = i * P - c_lo, j * P - s0  # tile origin in strip pixels
                 ua, ub = max(a0, 0), min(a0 + T, n)
-                va, vb = max(b0, 0), min(b0 + T, rows)
+                va, vb = max(b0, 0), min(b0 + T, h)
                 if ua >= ub or va >= vb:
                     continue
                 img, mask, jitter = self._tile(i, j)
@@ -274,18 +294,16 @@ class VirtualRoad:
         np.reciprocal(wsum, out=wsum)
         photo_mask = macc * wsum >= 0.5
         x0 = X_START_M + c_lo * self.r_m
-        cover, dark, centre = paint_cracks(self.cracks, x0, self.width_m / 2, self.cfg.resolution_mm, (rows, n))
+        # cracks painted with a margin of rows, so the halo blur is seamless across strips
+        e0, e1 = max(s0 - STRIP_MARGIN, 0), min(s1 + STRIP_MARGIN, self.rows)
+        cover, dark, centre = paint_cracks(self.cracks, x0, self.width_m / 2 - e0 * self.r_m,
+                                           self.cfg.resolution_mm, (e1 - e0, n))
         # soft crack edges: a halo of the blurred darkening around the sharp core
         soft = np.maximum(dark, cv2.GaussianBlur(dark, (0, 0), 1.2) * 0.6)
-        acc *= (wsum * (1.0 - soft))[..., None]               # 1/weights x crack shading, in place
+        crop = slice(s0 - e0, s0 - e0 + h)
+        acc *= (wsum * (1.0 - soft[crop]))[..., None]         # 1/weights x crack shading, in place
         bgr = cv2.convertScaleAbs(acc)                        # rounds and saturates to uint8
-        mask = photo_mask | (cover >= 0.5) | centre
-        for (mx, my, rad, col) in self._markers:
-            uv = self.ground_to_texture_px(np.array([[mx, my]]))[0] - (c_lo, 0)
-            if -rad / self.r_m - 2 < uv[0] < n + rad / self.r_m + 2:
-                cv2.circle(bgr, (int(round(uv[0] * 16)), int(round(uv[1] * 16))), int(round(rad / self.r_m * 16)),
-                           col, -1, cv2.LINE_AA, 4)
-        return bgr, mask
+        return bgr, photo_mask | (cover[crop] >= 0.5) | centre[crop]
 
     def cracks_in(self, x0_m: float, x1_m: float) -> list[Crack]:
         """Synthetic cracks that touch the stretch [x0_m, x1_m]."""
