@@ -21,6 +21,7 @@ from drivers.sim.road import VirtualRoad
 from vision.camera_model import CameraModel, camera_axes_in_vehicle, rot_z
 
 LEVELS = 3
+MAX_AHEAD_M = 5.0
 SKY_BGR = (205, 200, 190)
 
 
@@ -65,7 +66,6 @@ class GroundRenderer:
         # builds the next window (and its road section) while frames render from the current one
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="sim-road-prefetch") if prefetch else None
         self._next: Future | None = None
-        w, h = model.width, model.height
         rays = model.pixel_rays()
         self._n = np.ascontiguousarray((rays[..., :2] / rays[..., 2:3]).reshape(-1, 1, 2).astype(np.float32))
         self._max_off_axis_deg = float(np.degrees(np.arccos(np.clip(rays[..., 2].min(), -1, 1))))
@@ -110,8 +110,10 @@ class GroundRenderer:
         ground_u = m[..., 0][~sky] if sky is not None else m[..., 0].ravel()
         ground_v = m[..., 1][~sky] if sky is not None else m[..., 1].ravel()
         r = self.road.r_m
+        # near the horizon the footprint runs far ahead; texture there is far below a pixel, so
+        # windows stop MAX_AHEAD_M ahead and the rest samples the reflected border
         fx = ((float(ground_u.min()) + 0.5) * r + self.road.x_start_m,
-              (float(ground_u.max()) + 0.5) * r + self.road.x_start_m)
+              min((float(ground_u.max()) + 0.5) * r + self.road.x_start_m, MAX_AHEAD_M))
         # seen ground y relative to the camera (row 0 is y = width/2)
         fy = (self.road.width_m / 2 - (float(ground_v.max()) + 0.5) * r,
               self.road.width_m / 2 - (float(ground_v.min()) + 0.5) * r)
