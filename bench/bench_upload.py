@@ -6,7 +6,7 @@ The bundle is built from the CrackForest photos in ../shared/data/cfd/images (re
 JPEGs, about 32 KB each, cycled) or, with ``--frames large``, from 640x480 noise JPEGs of
 about 270 KB (a stand-in for full-resolution frames). The server is ``rover-ingest`` as a
 subprocess on 127.0.0.1 (no worker), the client the library's BundleUploader, no bandwidth
-limit. Baselines in the same run: ``shutil.copytree`` of the bundle, and the same copy with an
+limit, one file at a time (and once with ``parallel=4``). Baselines in the same run: ``shutil.copytree`` of the bundle, and the same copy with an
 fsync per file (the server fsyncs every acknowledged chunk).
 
 Resume overhead: the upload is interrupted once (a) by SIGKILL of the server at half the bytes,
@@ -126,7 +126,7 @@ def timed_copy(src: Path, dst: Path, fsync: bool) -> float:
 
 
 def timed_upload(bundle: Path, work: Path, chunk: int, interrupt: str | None = None,
-                 cli: bool = False) -> tuple[float, int, int, float]:
+                 cli: bool = False, parallel: int = 1) -> tuple[float, int, int, float]:
     """Seconds to delivery, bytes sent, bytes already on the server at (re)start, seconds the
     server took to restart (server interruption only)."""
     tokens = work / "tokens.txt"
@@ -157,7 +157,7 @@ def timed_upload(bundle: Path, work: Path, chunk: int, interrupt: str | None = N
             stats = dict(kv.split("=") for kv in out.split(";")[1].split() if "=" in kv)
             return dt, int(stats["sent_bytes"]), int(stats["already_on_server"]), 0.0
         up = BundleUploader(bundle, srv.url, TOKEN, chunk_bytes=chunk, backoff_base_s=0.05, backoff_max_s=0.5,
-                            max_failures=30)
+                            max_failures=30, parallel=parallel)
         restart = [0.0]
         if interrupt == "server":
             def killer():
@@ -196,13 +196,15 @@ def main() -> None:
         print(f"# {platform.machine()} Python {platform.python_version()}, load {os.getloadavg()[0]:.1f}; "
               f"bundle {nfiles} files, {total / 1e6:.1f} MB ({args.frames} frames), chunk {args.chunk_mb} MiB")
         # every scenario once per round, rounds interleaved: the machine's load hits all alike
-        runs: dict[str, list] = {k: [] for k in ("copy", "copy_fsync", "upload", "server_kill", "cli", "cli_kill")}
+        runs: dict[str, list] = {k: [] for k in ("copy", "copy_fsync", "upload", "upload_p4", "server_kill", "cli",
+                                                 "cli_kill")}
         for r in range(args.repeats):
             runs["copy"].append(timed_copy(bundle, tmp / f"copy{r}", False))
             runs["copy_fsync"].append(timed_copy(bundle, tmp / f"copysync{r}", True))
             shutil.rmtree(tmp / f"copy{r}")
             shutil.rmtree(tmp / f"copysync{r}")
             runs["upload"].append(timed_upload(bundle, tmp, chunk))
+            runs["upload_p4"].append(timed_upload(bundle, tmp, chunk, parallel=4))
             runs["server_kill"].append(timed_upload(bundle, tmp, chunk, interrupt="server"))
             runs["cli"].append(timed_upload(bundle, tmp, chunk, cli=True))
             runs["cli_kill"].append(timed_upload(bundle, tmp, chunk, interrupt="client"))
@@ -214,6 +216,9 @@ def main() -> None:
         u = med["upload"]
         print(f"tus upload (in process)  {u * 1e3:8.1f} ms  {mbps(u):7.1f} MB/s  "
               f"= {med['copy'] / u:.3f} x copytree, {med['copy_fsync'] / u:.3f} x copy+fsync")
+        p4 = med["upload_p4"]
+        print(f"tus upload, parallel=4   {p4 * 1e3:8.1f} ms  {mbps(p4):7.1f} MB/s  "
+              f"= {med['copy'] / p4:.3f} x copytree, {med['copy_fsync'] / p4:.3f} x copy+fsync")
         restart = statistics.median(x[3] for x in runs["server_kill"])
         resent = max(x[1] - total for x in runs["server_kill"])
         d = med["server_kill"]

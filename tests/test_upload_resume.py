@@ -171,3 +171,24 @@ def test_committed_but_not_recorded_is_confirmed_without_resending(tmp_path):
         again = BundleUploader(bundle, srv.url, TOKENS["rover01"])
         assert again.upload().delivered and again.stats.bytes_sent == 0
         assert len(load_state(bundle).confirmed) == len(json.loads((bundle / "manifest.json").read_text())["files"])
+
+
+def test_parallel_senders_survive_a_server_kill_within_one_chunk_each(tmp_path):
+    bundle = make_bundle(tmp_path, "rover01", total_mb=6.0, seed=27)
+    tokens = write_tokens(tmp_path / "tokens.txt")
+    srv = IngestProcess(tmp_path / "data", tokens, None, "--no-worker").start()
+    up = BundleUploader(bundle, srv.url, TOKENS["rover01"], chunk_bytes=CHUNK, bandwidth_bps=6e6, parallel=4,
+                        backoff_base_s=0.05, backoff_max_s=1.0, max_failures=30)
+    result = {}
+    th = threading.Thread(target=lambda: result.setdefault("state", up.upload()))
+    th.start()
+    try:
+        _wait_for(lambda: up.stats.bytes_sent >= 3 << 20, 30, "half sent")
+        srv.kill()
+        srv.start()
+        th.join(60)
+        assert result["state"].delivered
+    finally:
+        srv.stop()
+    assert up.stats.retries >= 1 and up.stats.bytes_resent <= 4 * CHUNK
+    _assert_delivered_identical(bundle, tmp_path / "data" / "bundles" / bundle.name)

@@ -1,7 +1,7 @@
 """``rover-upload``: deliver a session bundle to the ingest server over tus 1.0, resumably.
 
     rover-upload BUNDLE --to URL [--token-file F] [--bandwidth-kbps N] [--chunk-mb N]
-                 [--delete-after-confirm] [--quiet]
+                 [--parallel N] [--delete-after-confirm] [--quiet]
     rover-upload --pending RUNS_DIR --to URL ...     # every closed, undelivered bundle
 
 Exit status: 0 delivered (or nothing to do), 1 error, 75 server unreachable (try later;
@@ -34,6 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--token-file", default=DEFAULT_TOKEN_FILE, help=f"file holding this vehicle's token (default {DEFAULT_TOKEN_FILE})")
     ap.add_argument("--bandwidth-kbps", type=float, default=0.0, help="limit in kilobits per second; 0 = none")
     ap.add_argument("--chunk-mb", type=float, default=4.0, help="PATCH chunk size in MiB (the most an interruption re-sends)")
+    ap.add_argument("--parallel", type=int, default=1,
+                    help="files sent at once: hides network latency, but an interruption may cost that many chunks")
     ap.add_argument("--max-failures", type=int, default=10, help="consecutive failed attempts before giving up")
     ap.add_argument("--delete-after-confirm", action="store_true",
                     help="after the server confirmed every sha256, delete the content files (manifest.json and upload.json stay)")
@@ -73,7 +75,7 @@ async def _reachable(url: str) -> bool:
 def upload_one(bundle: Path, args: argparse.Namespace, token: str) -> None:
     up = BundleUploader(bundle, args.to, token, chunk_bytes=max(1, int(args.chunk_mb * (1 << 20))),
                         bandwidth_bps=args.bandwidth_kbps * 1000 / 8 if args.bandwidth_kbps > 0 else None,
-                        max_failures=args.max_failures, progress=not args.quiet and sys.stderr.isatty())
+                        max_failures=args.max_failures, parallel=args.parallel, progress=not args.quiet and sys.stderr.isatty())
     st = up.upload()
     s = up.stats
     print(f"delivered {bundle.name}: {len(st.confirmed)} files confirmed; total_bytes={s.bytes_total} "
@@ -86,8 +88,9 @@ def upload_one(bundle: Path, args: argparse.Namespace, token: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.chunk_mb <= 0 or args.bandwidth_kbps < 0 or args.max_failures < 1:
-        print("rover-upload: error: --chunk-mb and --max-failures must be positive, --bandwidth-kbps not negative",
+    if args.chunk_mb <= 0 or args.bandwidth_kbps < 0 or args.max_failures < 1 or args.parallel < 1:
+        print("rover-upload: error: --chunk-mb, --max-failures and --parallel must be positive, "
+              "--bandwidth-kbps not negative",
               file=sys.stderr)
         return 2
     try:

@@ -10,6 +10,7 @@ carries, for every manifest file, the sha256 the manifest promises; only then is
 from __future__ import annotations
 
 import asyncio
+import contextvars
 import hashlib
 import json
 import os
@@ -27,6 +28,7 @@ from rover.upload.state import FileState, UploadState, load_state, save_state, u
 from rover.upload.throttle import Backoff, RateLimiter
 
 PIECE_BYTES = 64 * 1024
+_BACKOFF: contextvars.ContextVar[Backoff] = contextvars.ContextVar("upload_backoff")
 SAVE_PERIOD_S = 0.5
 
 
@@ -78,7 +80,8 @@ def manifest_files(bundle: Path) -> tuple[bytes, dict[str, dict]]:
 class BundleUploader:
     def __init__(self, bundle: str | Path, server_url: str, token: str, *, chunk_bytes: int = 4 << 20,
                  bandwidth_bps: float | None = None, max_failures: int = 10, backoff_base_s: float = 0.25,
-                 backoff_max_s: float = 30.0, progress: bool = False, sock_read_timeout_s: float = 60.0):
+                 backoff_max_s: float = 30.0, progress: bool = False, sock_read_timeout_s: float = 60.0,
+                 parallel: int = 1):
         self.bundle = Path(bundle)
         if not self.bundle.is_dir():
             raise BundleError(f"{self.bundle}: not a bundle folder")
@@ -91,7 +94,10 @@ class BundleUploader:
             raise UploadError("chunk size must be positive")
         self.chunk_bytes = chunk_bytes
         self.limiter = RateLimiter(bandwidth_bps)
-        self.backoff = Backoff(backoff_base_s, backoff_max_s, max_failures)
+        if parallel < 1:
+            raise UploadError("parallel must be at least 1")
+        self.parallel = parallel
+        self._backoff_args = (backoff_base_s, backoff_max_s, max_failures)
         self.progress = progress
         self.sock_read_timeout_s = sock_read_timeout_s
         self.stats = UploadStats()
@@ -107,6 +113,7 @@ class BundleUploader:
         return asyncio.run(self.upload_async())
 
     async def upload_async(self) -> UploadState:
+        _BACKOFF.set(Backoff(*self._backoff_args))
         raw, files = manifest_files(self.bundle)
         man_sha = hashlib.sha256(raw).hexdigest()
         st = load_state(self.bundle)
@@ -134,8 +141,7 @@ class BundleUploader:
                 if not self._with_body:
                     await self._retrying(self._reconcile, http, st, sizes, hashes)
                 for _round in range(3):
-                    for rel in order:
-                        await self._retrying(self._send_file, http, st, rel, sizes[rel], hashes[rel])
+                    await self._send_all(http, st, order, sizes, hashes)
                     missing = await self._retrying(self._commit, http, st, files)
                     if not missing:
                         return st
@@ -182,7 +188,31 @@ class BundleUploader:
         self._save(st, force=True)
         self._with_body = True
 
+    async def _send_all(self, http: aiohttp.ClientSession, st: UploadState, order: list[str],
+                        sizes: dict[str, int], hashes: dict[str, str]) -> None:
+        """Send every file, ``parallel`` at a time (each sender with its own back-off)."""
+        pending = list(reversed(order))
+
+        async def sender() -> None:
+            _BACKOFF.set(Backoff(*self._backoff_args))
+            while pending:
+                rel = pending.pop()
+                await self._retrying(self._send_file, http, st, rel, sizes[rel], hashes[rel])
+
+        tasks = [asyncio.create_task(sender()) for _ in range(min(self.parallel, len(order)))]
+        try:
+            await asyncio.gather(*tasks)
+        finally:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
     # ---- retries -------------------------------------------------------------
+    @property
+    def backoff(self) -> Backoff:
+        """The back-off of the calling task (one per parallel sender)."""
+        return _BACKOFF.get()
+
     async def _retrying(self, op, *args):
         while True:
             try:

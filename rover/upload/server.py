@@ -148,6 +148,10 @@ class IngestServer:
             resp = web.json_response({"error": str(e)}, status=400)
         except web.HTTPException as e:
             resp = e
+        except ConnectionError as e:
+            # the client went away mid-body; the chunk was already cut back, nothing to answer
+            log.info("%s %s: connection lost: %s", request.method, request.path, e)
+            resp = web.json_response({"error": "connection lost"}, status=400)
         resp.headers["Tus-Resumable"] = tus.TUS_VERSION
         return resp
 
