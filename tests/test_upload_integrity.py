@@ -26,9 +26,10 @@ class CorruptingProxy:
     """Forwards 127.0.0.1:port to the server, flipping one body byte of the first request
     starting with ``method`` whose body is over 1000 bytes."""
 
-    def __init__(self, upstream_port: int, method: bytes = b"PATCH "):
+    def __init__(self, upstream_port: int, method: bytes = b"PATCH ", limit: int = 1):
         self.upstream_port = upstream_port
         self.method = method
+        self.limit = limit
         self.port = free_port()
         self.flipped = 0
         self.loop = asyncio.new_event_loop()
@@ -66,10 +67,10 @@ class CorruptingProxy:
         try:
             while data := await reader.read(65536):
                 data = bytearray(data)
-                if corrupt and not self.flipped:
+                if corrupt and self.flipped < self.limit:
                     start = len(seen)
                     seen += data
-                    while not self.flipped:
+                    while self.flipped < self.limit:
                         p = seen.find(self.method, search_from)
                         h = seen.find(b"\r\n\r\n", p) if p >= 0 else -1
                         if h < 0:
@@ -82,8 +83,10 @@ class CorruptingProxy:
                         target = h + 4 + 1000
                         if target >= len(seen):
                             break
-                        data[target - start] ^= 0xFF
-                        self.flipped += 1
+                        if target >= start:
+                            data[target - start] ^= 0xFF
+                            self.flipped += 1
+                        search_from = h + 4 + length
                 writer.write(bytes(data))
                 await writer.drain()
         except (ConnectionError, asyncio.CancelledError):
@@ -115,6 +118,19 @@ def test_corrupted_chunk_is_rejected_with_460_and_sent_again(tmp_path, method, c
     assert check_bundle(delivered) == []
     for rel, e in json.loads((bundle / "manifest.json").read_text())["files"].items():
         assert sha256_file(delivered / rel) == e["sha256"]
+
+
+def test_a_link_that_corrupts_every_chunk_is_a_clear_error(tmp_path):
+    bundle = make_bundle(tmp_path, "rover01", total_mb=0.3, seed=42)
+    tokens = write_tokens(tmp_path / "tokens.txt")
+    with (IngestProcess(tmp_path / "data", tokens, None, "--no-worker") as srv,
+          CorruptingProxy(srv.port, b"PATCH ", limit=10**9) as proxy):
+        up = BundleUploader(bundle, f"http://127.0.0.1:{proxy.port}", TOKENS["rover01"], chunk_bytes=16 * 1024)
+        with pytest.raises(UploadError, match="rejected the checksum .* 5 times in a row: the link corrupts data"):
+            up.upload()
+        assert proxy.flipped == 5 and up.stats.checksum_rejections == 5
+    assert files_under(tmp_path / "data" / "bundles") == []
+    assert not load_state(bundle).delivered
 
 
 def test_wrong_or_missing_token_gets_401_and_nothing_is_stored(tmp_path):

@@ -30,6 +30,7 @@ from rover.upload.throttle import Backoff, RateLimiter
 PIECE_BYTES = 64 * 1024
 _BACKOFF: contextvars.ContextVar[Backoff] = contextvars.ContextVar("upload_backoff")
 SAVE_PERIOD_S = 0.5
+MAX_CHECKSUM_REJECTIONS = 5
 
 
 class _Transient(Exception):
@@ -270,6 +271,7 @@ class BundleUploader:
                 if offset == length:
                     self.backoff.reset()
         self._known(rel, offset, first_look=True)
+        rejected = 0
         with (self.bundle / rel).open("rb") as fh:
             while offset < length:
                 fh.seek(offset)
@@ -282,11 +284,16 @@ class BundleUploader:
                     raise _Transient(f"{rel}: upload vanished on the server")
                 except _ChecksumRejected:
                     self.stats.checksum_rejections += 1
+                    rejected += 1
+                    if rejected >= MAX_CHECKSUM_REJECTIONS:
+                        raise UploadError(f"send {rel}: the server rejected the checksum of the chunk at "
+                                          f"{offset} {rejected} times in a row: the link corrupts data")
                     offset = await self._head(http, fs.url, rel)
                     continue
                 self.stats.bytes_acked += len(chunk)
                 self._known(rel, offset)
                 self.backoff.reset()
+                rejected = 0
         fs.done = True
         self._save(st)
 
