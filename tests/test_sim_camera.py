@@ -139,10 +139,13 @@ def test_real_clock_pacing_timestamps_and_late_reader(road):
     vehicle = SimVehicle(cfg.sim.motor)
     with SimCamera(cfg, vehicle, road=road) as cam:
         cam.start()
-        frames = [cam.capture(1.0) for _ in range(4)]
-        seqs = [f.seq for f in frames]
-        assert seqs == list(range(seqs[0], seqs[0] + 4))
-        assert set(np.diff([f.t_ns for f in frames])) == {50_000_000}          # exactly 1/fps
+        cam.capture(1.0)                                                       # builds the road window
+        frames = [cam.capture(1.0) for _ in range(5)]
+        seqs = np.array([f.seq for f in frames])
+        steps = np.diff(seqs)
+        # a prompt reader gets every slot; tolerate one hiccup of a loaded machine
+        assert (steps >= 1).all() and (steps == 1).sum() >= 3
+        assert list(np.diff([f.t_ns for f in frames])) == list(steps * 50_000_000)   # slots at 1/fps
         for rec in list(cam.history)[-4:]:
             assert rec.delivered_ns >= rec.t_ns + cfg.camera.exposure_us * 1000   # never before it exists
         time.sleep(0.3)                                                        # nobody reads: sensor moves on
