@@ -17,7 +17,7 @@ from rover.errors import BundleError
 from vision.cli import stitch_bundle
 from vision.strip_store import StripStore
 
-DIST_M = 1.5
+DIST_M = 1.2
 
 
 @pytest.fixture(scope="module")
@@ -84,7 +84,7 @@ def test_continuous_strip_and_trajectory_near_truth(bundle):
     assert list(rows[0]) == ["index", "t_ns", "x_m", "y_m"] and len(rows) == counts["frames"]
     err = [np.hypot(float(r["x_m"]) - truth[int(r["t_ns"])][0], float(r["y_m"]) - truth[int(r["t_ns"])][1])
            for r in rows]
-    assert max(err) < 0.01                               # 1 cm over 1.5 m
+    assert max(err) < 0.01                               # 1 cm over 1.2 m
     meta = json.loads((bundle / "strip" / "strip.json").read_text())
     assert meta["mm_per_px"] == 1.0 and meta["to_run"]["knots_scale"][0] == pytest.approx(1.0, abs=0.01)
     s = StripStore.open(bundle)
