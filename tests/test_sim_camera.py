@@ -154,27 +154,38 @@ def test_real_clock_pacing_timestamps_and_late_reader(road):
         assert late.image.shape == (240, 320, 3) and late.image.dtype == np.uint8
 
 
-def test_faults_stall_drop_corrupt(road):
+def test_faults_drop_and_corrupt(road):
     cfg = make_cfg()
-    with SimCamera(cfg, SimVehicle(cfg.sim.motor), road=road) as cam:
+    clock = Clock()                               # virtual clock: slots are exact, no scheduling noise
+    with SimCamera(cfg, SimVehicle(cfg.sim.motor, clock=clock), clock=clock, pace=False, road=road) as cam:
         cam.start()
         first = cam.capture(1.0)
         cam.drop_next(2)
         after_drop = cam.capture(1.0)
         assert after_drop.seq == first.seq + 3
+        assert after_drop.t_ns - first.t_ns == 3 * 50_000_000
         cam.corrupt_next()
         bad = cam.capture(1.0)
         good = cam.capture(1.0)
         assert cam.history[-2].corrupt and not cam.history[-1].corrupt
         assert np.abs(bad.image.astype(int) - good.image.astype(int)).mean() > 30
+        assert [h.seq for h in cam.history] == [0, 3, 4, 5]
+
+
+def test_stall_on_the_real_clock(road):
+    cfg = make_cfg()
+    with SimCamera(cfg, SimVehicle(cfg.sim.motor), road=road) as cam:
+        cam.start()
+        good = cam.capture(1.0)
         cam.stall(0.5)
         t = time.monotonic()
         with pytest.raises(CameraStallError):
             cam.capture(0.15)
         assert time.monotonic() - t >= 0.14                                     # it waited its timeout
         resumed = cam.capture(1.0)
-        assert resumed.seq > good.seq + 5                                       # frames of the stall are gone
-        assert [h.seq for h in cam.history][-1] == resumed.seq
+        assert resumed.seq >= good.seq + 10                                     # 0.5 s of slots are gone
+        assert resumed.t_ns >= good.t_ns + 500_000_000
+        assert cam.history[-1].seq == resumed.seq
 
 
 def test_offline_stall_on_a_virtual_clock(road):
