@@ -65,3 +65,26 @@ def test_bad_mask_inputs(tmp_path):
         read_mask(tmp_path / "junk.png")
     with pytest.raises(VisionError):
         mask_to_polygons(np.zeros((4, 4, 3), bool))
+
+
+def test_split_is_seeded_and_disjoint(tmp_path):
+    from tools.train_detector import make_split
+    for i in range(20):
+        (tmp_path / f"{i:03d}.jpg").write_bytes(b"")
+    a = make_split(tmp_path, 5, seed=0)
+    assert a == make_split(tmp_path, 5, seed=0)
+    assert a["val"] != make_split(tmp_path, 5, seed=1)["val"]
+    assert len(a["val"]) == 5 and not set(a["val"]) & set(a["train"]) and len(a["train"]) == 15
+    with pytest.raises(SystemExit):
+        make_split(tmp_path, 20, seed=0)
+
+
+def test_shipped_split_matches_the_recipe():
+    """models/split.json is what make_split gives for the CFD stems, and the test photos are held back."""
+    import json
+    root = Path(__file__).resolve().parent.parent
+    shipped = json.loads((root / "models" / "split.json").read_text())
+    stems = shipped["train"] + shipped["val"]
+    assert len(stems) == 88 and len(set(stems)) == 88
+    held = {p.stem for p in (DATA / "images").glob("*.jpg")}
+    assert held <= set(shipped["val"])

@@ -119,7 +119,63 @@ def train(args: argparse.Namespace) -> dict:
     return {"split": split, "record": record}
 
 
+def write_model_card(path: Path, record: dict, split: dict, bench: dict | None, notes: str = "") -> None:
+    """models/README.md: what the shipped model is, how it was made and how good it is."""
+    lines = [
+        "# Crack detector model card", "",
+        f"`{Path(record['model']).name}`: YOLOv8n-seg ({record['arch']}, trained from the architecture "
+        "definition, no pretrained weights), one class `crack`, Ultralytics-format ONNX "
+        f"(opset 17, input 1x3x{record['imgsz']}x{record['imgsz']}), {record['bytes'] / 1e6:.1f} MB.", "",
+        "## Data and split",
+        f"CrackForest (CFD, Shi et al. 2016; `../shared/data/cfd`, 480x320 photos). Seeded split "
+        f"(seed {split['seed']}, `models/split.json`): {len(split['train'])} train, {len(split['val'])} "
+        f"held-back validation images: {', '.join(split['val'])}.",
+        f"Labels: connected components of the masks, dilated {record['dilate_px']} px before contour "
+        "tracing (CFD cracks are 1-3 px wide), components longer than 160 px split along their axis.", "",
+        "## Recipe",
+        f"`tools/train_detector.py`, image size {record['imgsz']}, {record['epochs']} epochs "
+        f"(Ultralytics time budget {record.get('hours_budget', 0)} h), batch {record['batch']}, AdamW, "
+        "cosine LR; augmentation: mosaic, flips both ways, rotation +-180 deg, scale 0.5, translate, "
+        "HSV brightness/saturation, motion/defocus blur and sensor noise (p=0.3). "
+        f"Loss options: {json.dumps(record['loss'])}.",
+        f"Training time {record['train_seconds'] / 60:.1f} min on {record['hardware']} "
+        f"(torch {record['torch']}; 2 cores shared with the team's jobs, niced).", "",
+    ]
+    if bench:
+        lines += ["## Metrics on the held-back split (`python -m bench.bench_detect`)", "",
+                  "| variant | P | R | F1 | IoU | P 2px | R 2px | F1 2px | IoU 2px |", "|---|---|---|---|---|---|---|---|---|"]
+        for name in ("yolo", "classical"):
+            m = bench[name]
+            lines.append(f"| {name} | " + " | ".join(f"{m[k]:.3f}" for k in (
+                "precision", "recall", "f1", "iou", "precision_tol2", "recall_tol2", "f1_tol2", "iou_tol2")) + " |")
+        sp = bench["speed_1core"]
+        lines += ["", f"One core (onnxruntime intra_op_num_threads=1): session {sp['session_ms']} ms, full predict "
+                  f"{sp['predict_ms']} ms per 480x320 photo; classical {sp['classical_ms']} ms.", ""]
+    if notes:
+        lines += ["## Notes", notes, ""]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def card_main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="train_detector card", description="(re)write models/README.md")
+    ap.add_argument("--record", type=Path, required=True, help="training record JSON line (last one used)")
+    ap.add_argument("--split", type=Path, default=Path("models/split.json"))
+    ap.add_argument("--bench", type=Path, default=None, help="last JSON line of bench.bench_detect")
+    ap.add_argument("--notes", type=Path, default=None, help="markdown notes appended to the card")
+    ap.add_argument("--out", type=Path, default=Path("models/README.md"))
+    a = ap.parse_args(argv)
+    record = json.loads(a.record.read_text().strip().splitlines()[-1])
+    bench = json.loads(a.bench.read_text().strip().splitlines()[-1]) if a.bench else None
+    write_model_card(a.out, record, json.loads(a.split.read_text()), bench,
+                     a.notes.read_text() if a.notes else "")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    import sys
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["card"]:
+        return card_main(argv[1:])
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default="../shared/data/cfd", help="folder with images/ and masks/")
     ap.add_argument("--val-count", type=int, default=16, help="images held back for validation")
@@ -147,6 +203,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     result = train(args)
     Path(args.split_out).write_text(json.dumps(result["split"], indent=1) + "\n")
+    if args.split_out == "models/split.json":
+        write_model_card(Path("models/README.md"), result["record"], result["split"], None)
     if args.record_out:
         with open(args.record_out, "a") as f:
             f.write(json.dumps(result["record"]) + "\n")
