@@ -141,7 +141,7 @@ class StitchConfig:
     enhance_sharpen: float = opt(0.5, min=0.0, max=5.0, help="weight of the Laplacian sharpening term")
     register_scale: float = opt(0.4, min=0.1, max=1.0, help="SIFT runs on the bird's-eye view resized by this factor")
     sift_features: int = opt(500, min=50, max=5000, help="SIFT keypoints per frame")
-    keyframe_m: float = opt(0.2, min=0.0, max=2.0, help="frames register to a keyframe until it lies this far behind (fewer links in the chain = less drift)")
+    keyframe_m: float = opt(0.3, min=0.0, max=2.0, help="frames register to a keyframe until it lies this far behind (fewer links in the chain = less drift)")
     min_inliers: int = opt(20, min=6, max=1000, help="fewer RANSAC inliers = rejected registration, odometry used")
     max_disagreement_mm: float = opt(25.0, min=1.0, max=500.0, help="registration further than this from the odometry prediction is rejected")
     blend_sigma_px: float = opt(6.0, min=0.5, max=100.0, help="width of the Gaussian alpha ramp at the stitching frontier")

@@ -224,7 +224,7 @@ class Stitcher:
         # unless the keyframe is about to fall out of view
         travelled = (odo_m - ref.odo_m) * self._odo_k
         weak = reg.ok and reg.inliers < 3 * self.cfg.min_inliers
-        if (reg.ok and (travelled >= self.cfg.keyframe_m or weak)) or travelled >= 1.5 * max(self.cfg.keyframe_m, 0.1):
+        if (reg.ok and (travelled >= self.cfg.keyframe_m or weak)) or travelled >= self.cfg.keyframe_m + 0.08:
             self._ref = _Ref(index, t_ns, odo_m, heading_rad, H, feats)
         return Placement(index, t_ns, H, inliers=reg.inliers, fallback=fallback, reason=reason)
 
