@@ -105,7 +105,7 @@ def measure_ours(bundle: Path, localise: bool) -> dict:
             k = int(np.argmin(np.abs(dist_true - d)))
             drift[f"{d:g}m"] = {"ours_pct": 100 * pos_err[k] / dist_true[k],
                                 "odometry_pct": 100 * abs((odo_frames[k] - odo_frames[0]) - dist_true[k]) / dist_true[k]}
-    res = {"frames": len(frames), "counts": counts,
+    res = {"frames": len(frames), "counts": counts, "load_avg_1min": os.getloadavg()[0],
            "ms_per_frame_median": 1000 * float(np.median(times[1:])),
            "ms_per_frame_p95": 1000 * float(np.percentile(times[1:], 95)),
            "pair_err_h_px_median": float(np.median(err_h)), "pair_err_h_px_p95": float(np.percentile(err_h, 95)),
