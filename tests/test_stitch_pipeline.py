@@ -204,3 +204,11 @@ def test_cli_stitch_and_mosaic(bundle, tmp_path, capsys):
     assert img.shape[1] == pytest.approx((u1 - u0) * 0.25, abs=1) and img.std() > 5
     assert rover_main(["mosaic", str(tmp_path), "--out", str(out)]) == 1
     assert "strip.json: missing" in capsys.readouterr().err
+
+
+def test_many_frames_lost_upstream_still_registered(bundle):
+    """The daemon's vision queue may drop several frames in a row: no flagged seam, no gap."""
+    rewrite_frames_csv(bundle, lambda lines: lines[:12] + lines[17:])     # 5 frames (0.25 m) missing
+    counts = stitch_bundle(bundle)
+    assert counts["fallback"] == 0, [r["reason"] for r in flagged(bundle)]
+    assert central_gap_columns(bundle) == 0

@@ -90,8 +90,10 @@ class FrontierBlender:
             return PaintResult(None, 0, float("nan"))
         ramp = paint & covered & (alpha < 0.99)
         if ramp.any():
-            diff = cv2.absdiff(cv2.cvtColor(new, cv2.COLOR_BGR2GRAY), cv2.cvtColor(old, cv2.COLOR_BGR2GRAY))
-            residual = float(diff[ramp].mean())
+            d = (cv2.cvtColor(new, cv2.COLOR_BGR2GRAY).astype(np.int16)
+                 - cv2.cvtColor(old, cv2.COLOR_BGR2GRAY).astype(np.int16))[ramp]
+            # an exposure change shifts the whole ramp: only what differs beyond that counts
+            residual = float(np.abs(d - np.median(d)).mean())
         else:
             residual = float("nan")
         a = np.where(paint, alpha, 0.0).astype(np.float32)

@@ -109,7 +109,8 @@ class Stitcher:
         # strip px = BEV px of frame 0 shifted so the run origin sits at strip (0, 0)
         o = self.rect.origin_bev
         self.H0 = np.array([[1.0, 0, -o[0]], [0, 1.0, -o[1]], [0, 0, 1.0]])
-        self._ref: _Ref | None = None
+        self._ref: _Ref | None = None          # keyframe
+        self._last: _Ref | None = None         # newest frame with features
         self.last_registration = None
         self._last_t_ns: int | None = None
         self._last_index: int | None = None
@@ -196,9 +197,14 @@ class Stitcher:
             if feats is None:
                 return Placement(index, t_ns, None, reason=note + (problem or "no features") + "; waiting for a usable first frame")
             H = self.H0.copy()
-            self._ref = _Ref(index, t_ns, odo_m, heading_rad, H, feats)
+            self._ref = self._last = _Ref(index, t_ns, odo_m, heading_rad, H, feats)
             self._window.append(_Win(index, t_ns * 1e-9, H))
             return Placement(index, t_ns, H, inliers=len(feats.xy))
+        # frames lost upstream (vision queue full) can leave the keyframe out of view: use the newest frame
+        use_last = (self._last is not None and self._last.index != ref.index
+                    and (odo_m - ref.odo_m) * self._odo_k > self.cfg.keyframe_m + 0.08)
+        if use_last:
+            ref = self._last
         pred = self._predicted(ref, odo_m, heading_rad)
         if feats is None:
             pl = Placement(index, t_ns, ref.H @ pred, fallback=True, reason=note + problem)
@@ -224,8 +230,10 @@ class Stitcher:
         # unless the keyframe is about to fall out of view
         travelled = (odo_m - ref.odo_m) * self._odo_k
         weak = reg.ok and reg.inliers < 3 * self.cfg.min_inliers
-        if (reg.ok and (travelled >= self.cfg.keyframe_m or weak)) or travelled >= self.cfg.keyframe_m + 0.08:
-            self._ref = _Ref(index, t_ns, odo_m, heading_rad, H, feats)
+        new = _Ref(index, t_ns, odo_m, heading_rad, H, feats)
+        if use_last or (reg.ok and (travelled >= self.cfg.keyframe_m or weak)) or travelled >= self.cfg.keyframe_m + 0.08:
+            self._ref = new
+        self._last = new
         return Placement(index, t_ns, H, inliers=reg.inliers, fallback=fallback, reason=reason)
 
     def _paint(self, pl: Placement, bev: np.ndarray) -> None:
@@ -270,8 +278,9 @@ class Stitcher:
         for w, P in zip(win, poses):
             w.H = P
         adjusted = {w.index: w.H for w in win}
-        if self._ref is not None and self._ref.index in adjusted:
-            self._ref.H = adjusted[self._ref.index]
+        for r in (self._ref, self._last):
+            if r is not None and r.index in adjusted:
+                r.H = adjusted[r.index]
         # trajectory points of adjusted frames follow their poses
         for k in range(len(self._traj) - 1, max(-1, len(self._traj) - len(win) - 1), -1):
             idx, t, _, _ = self._traj[k]
