@@ -102,3 +102,18 @@ def test_a_dead_worker_is_started_again(tmp_path):
         BundleUploader(bundle, srv.url, TOKENS["rover01"]).upload()
         [entry] = _wait_hfr(srv, "rover01", 1)
     assert entry["hfr"]["state"] == "done"
+
+
+def test_the_real_rover_hfr_runs_on_a_received_bundle(tmp_path):
+    import pytest
+    pytest.importorskip("tools.hfr")
+    bundle = make_bundle(tmp_path, "rover01", total_mb=0.5, seed=28)
+    data = tmp_path / "data"
+    with IngestProcess(data, write_tokens(tmp_path / "tokens.txt"), None,
+                       "--hfr-command", f"{sys.executable} -m tools.hfr --quiet") as srv:
+        BundleUploader(bundle, srv.url, TOKENS["rover01"]).upload()
+        [entry] = _wait_hfr(srv, "rover01", 1, timeout_s=120)
+    log = (data / "logs" / f"{bundle.name}.hfr.log").read_text()
+    assert entry["hfr"]["state"] == "done", log
+    assert (data / "bundles" / bundle.name / "hfr").is_dir()
+    assert not (bundle / "hfr").exists()          # the vehicle's copy is untouched
