@@ -212,3 +212,17 @@ def test_many_frames_lost_upstream_still_registered(bundle):
     counts = stitch_bundle(bundle)
     assert counts["fallback"] == 0, [r["reason"] for r in flagged(bundle)]
     assert central_gap_columns(bundle) == 0
+
+
+def test_restitching_a_closed_bundle_keeps_its_manifest_sound(bundle):
+    from rover.bundle import check_bundle, write_manifest
+    stitch_bundle(bundle)
+    write_manifest(bundle, {"vehicle": "rover01"})
+    assert check_bundle(bundle) == []
+    stitch_bundle(bundle)                                  # new strip: its entries are replaced
+    assert check_bundle(bundle) == []
+    with frame_file(bundle, 3).open("ab") as fh:           # damage elsewhere is not hidden
+        fh.write(b"x")
+    stitch_bundle(bundle)
+    problems = check_bundle(bundle)
+    assert len(problems) == 1 and frame_file(bundle, 3).name in problems[0]

@@ -71,7 +71,37 @@ def stitch_bundle(bundle: str | Path, cfg=None, progress: bool = False, debug=No
         old.rename(root / ".strip.old")
     (root / tmp_name).rename(old)
     shutil.rmtree(root / ".strip.old", ignore_errors=True)
+    _refresh_manifest_strip(root)
     return counts
+
+
+def _refresh_manifest_strip(root: Path) -> None:
+    """A closed bundle's manifest lists strip/ files: replace those entries, touch nothing else.
+
+    Other entries are not re-hashed, so a damaged frame still shows in `rover bundle check`.
+    """
+    import json
+    import os
+    from rover.bundle import MANIFEST, content_files, sha256_file
+    p = root / MANIFEST
+    if not p.is_file():
+        return
+    try:
+        man = json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise BundleError(f"{p}: unreadable manifest, strip rebuilt but not listed: {e}") from e
+    files = {k: v for k, v in man.get("files", {}).items() if not k.startswith("strip/")}
+    for f in content_files(root):
+        rel = str(f.relative_to(root))
+        if rel.startswith("strip/"):
+            files[rel] = {"sha256": sha256_file(f), "bytes": f.stat().st_size}
+    man["files"] = dict(sorted(files.items()))
+    tmp = root / (MANIFEST + ".tmp")
+    with tmp.open("w") as fh:
+        json.dump(man, fh, indent=1)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, p)
 
 
 def export_mosaic(bundle: str | Path, out: str | Path, scale: float = 1.0) -> tuple[int, int]:
