@@ -126,7 +126,7 @@ def timed_copy(src: Path, dst: Path, fsync: bool) -> float:
 
 
 def timed_upload(bundle: Path, work: Path, chunk: int, interrupt: str | None = None,
-                 cli: bool = False, parallel: int = 1) -> tuple[float, int, int, float]:
+                 cli: bool = False, parallel: int = 1, limit_bps: float | None = None) -> tuple[float, int, int, float]:
     """Seconds to delivery, bytes sent, bytes already on the server at (re)start, seconds the
     server took to restart (server interruption only)."""
     tokens = work / "tokens.txt"
@@ -157,7 +157,7 @@ def timed_upload(bundle: Path, work: Path, chunk: int, interrupt: str | None = N
             stats = dict(kv.split("=") for kv in out.split(";")[1].split() if "=" in kv)
             return dt, int(stats["sent_bytes"]), int(stats["already_on_server"]), 0.0
         up = BundleUploader(bundle, srv.url, TOKEN, chunk_bytes=chunk, backoff_base_s=0.05, backoff_max_s=0.5,
-                            max_failures=30, parallel=parallel)
+                            max_failures=30, parallel=parallel, bandwidth_bps=limit_bps)
         restart = [0.0]
         if interrupt == "server":
             def killer():
@@ -186,6 +186,8 @@ def main() -> None:
     ap.add_argument("--mb", type=float, default=40.0)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--chunk-mb", type=float, default=4.0)
+    ap.add_argument("--limit-kbps", type=float, default=0.0,
+                    help="only measure how well a bandwidth limit (kilobits/s) is kept")
     args = ap.parse_args()
     chunk = int(args.chunk_mb * (1 << 20))
     with tempfile.TemporaryDirectory(prefix="bench_upload_") as tmp:
@@ -195,6 +197,13 @@ def main() -> None:
         nfiles = sum(1 for p in bundle.rglob("*") if p.is_file())
         print(f"# {platform.machine()} Python {platform.python_version()}, load {os.getloadavg()[0]:.1f}; "
               f"bundle {nfiles} files, {total / 1e6:.1f} MB ({args.frames} frames), chunk {args.chunk_mb} MiB")
+        if args.limit_kbps > 0:
+            limit_bps = args.limit_kbps * 1000 / 8
+            for parallel in (1, 4):
+                dt = timed_upload(bundle, tmp, chunk, parallel=parallel, limit_bps=limit_bps)[0]
+                print(f"limit {args.limit_kbps:.0f} kbit/s = {limit_bps / 1e6:.2f} MB/s, parallel={parallel}: "
+                      f"{dt * 1e3:.0f} ms, {total / dt / 1e6:.2f} MB/s = {total / dt / limit_bps:.3f} x the limit")
+            return
         # every scenario once per round, rounds interleaved: the machine's load hits all alike
         runs: dict[str, list] = {k: [] for k in ("copy", "copy_fsync", "upload", "upload_p4", "server_kill", "cli",
                                                  "cli_kill")}
