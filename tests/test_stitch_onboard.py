@@ -84,3 +84,15 @@ def test_process_after_close_refused(tmp_path):
     vis.close()
     with pytest.raises(VisionError):
         vis.process(Frame(0, 1, np.zeros((600, 800, 3), np.uint8), 1, 1), Odometry(1, 0, 0), Pose(1, 0, 0, 0, 30))
+
+
+def test_debug_hooks_see_each_stage(sim_bundle, tmp_path):
+    from vision.stitch import Stitcher
+    rd = BundleReader(sim_bundle)
+    seen = []
+    with Stitcher(_cfg().vision.stitch, rd.camera(), tmp_path,
+                  debug=lambda stage, idx, img: seen.append((stage, idx, img.shape))) as st:
+        rec = rd.frames()[0]
+        st.add(rec.index, rec.t_ns, rd.read_image(rec), 0.0)
+    assert [s for s, _, _ in seen] == ["enhanced", "bev"]
+    assert seen[0][2] == (600, 800, 3) and seen[1][2] == (st.rect.height, st.rect.width, 3)

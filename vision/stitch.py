@@ -157,6 +157,7 @@ class Stitcher:
         self._odo_last = odo_distance_m
 
         enhanced = enhance(image, self.enhance_params)                       # 1 enhance
+        self._hook("enhanced", index, enhanced)
         bev = self.rect.warp(enhanced)                                       # 2+3 undistort + rectify
         gray = cv2.cvtColor(bev, cv2.COLOR_BGR2GRAY)
         self._hook("bev", index, bev)
