@@ -217,6 +217,12 @@ def test_bad_client_input_is_refused_clearly(tmp_path):
     (changed / "frames" / "000000.jpg").write_bytes(b"shorter")
     with pytest.raises(Exception, match="the manifest says"):
         BundleUploader(changed, "http://127.0.0.1:1", "t").upload()
+    evil = make_bundle(tmp_path / "e", "rover01", total_mb=0.1, seed=43)
+    man = json.loads((evil / "manifest.json").read_text())
+    man["files"]["../../etc/passwd"] = {"sha256": "0" * 64, "bytes": 1}
+    (evil / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(Exception, match="bad file path '../../etc/passwd'"):
+        BundleUploader(evil, "http://127.0.0.1:1", "t").upload()
     # same size, other content: the server refuses to confirm it
     altered = make_bundle(tmp_path / "c", "rover01", total_mb=0.1, seed=9)
     f = altered / "frames" / "000000.jpg"

@@ -19,7 +19,8 @@ import aiohttp
 
 from rover.bundle import MANIFEST
 from rover.errors import RoverError, UploadError
-from rover.upload.client import BundleUploader, delete_delivered
+from rover.upload.client import BundleUploader
+from rover.upload.local import delete_delivered
 from rover.upload.state import load_state
 from rover.upload.tokens import read_token_file
 

@@ -13,7 +13,6 @@ import asyncio
 import contextvars
 import hashlib
 import json
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,8 +22,9 @@ import aiohttp
 
 from rover.bundle import MANIFEST
 from rover.errors import AuthError, BundleError, UploadError
+from rover.upload.local import manifest_files
 from rover.upload import tus
-from rover.upload.state import FileState, UploadState, load_state, save_state, utc_now
+from rover.upload.state import FileState, UploadState, adopt_server_listing, load_state, save_state, utc_now
 from rover.upload.throttle import Backoff, RateLimiter
 
 PIECE_BYTES = 64 * 1024
@@ -54,28 +54,6 @@ class UploadStats:
     def bytes_resent(self) -> int:
         """Bytes sent beyond what this process had to deliver (meaningful once delivered)."""
         return max(0, self.bytes_sent - (self.bytes_total - self.bytes_already_on_server))
-
-
-def manifest_files(bundle: Path) -> tuple[bytes, dict[str, dict]]:
-    """Raw manifest and its file table; each listed file must exist with its listed size."""
-    p = bundle / MANIFEST
-    try:
-        raw = p.read_bytes()
-        files = json.loads(raw)["files"]
-    except FileNotFoundError as e:
-        raise BundleError(f"{p}: missing; a bundle is uploaded only after the run closed it "
-                          "(or `rover bundle repair`)") from e
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise BundleError(f"{p}: unreadable manifest: {e}") from e
-    for rel, entry in files.items():
-        f = bundle / rel
-        try:
-            size = f.stat().st_size
-        except OSError as e:
-            raise BundleError(f"{f}: listed in the manifest but missing") from e
-        if size != entry.get("bytes"):
-            raise BundleError(f"{f}: {size} bytes, the manifest says {entry.get('bytes')}")
-    return raw, files
 
 
 class BundleUploader:
@@ -173,19 +151,7 @@ class BundleUploader:
                 return                              # a server without the listing: HEAD each URL instead
             self._check_status(resp, f"list uploads of {self.bundle.name}", text)
             listed = _json_or_empty(text).get("uploads") or []
-        held: dict[str, dict] = {}
-        for u in listed:
-            rel = u.get("path")
-            if rel in sizes and u.get("length") == sizes[rel] and u.get("sha256") in ("", hashes[rel]):
-                if rel not in held or u.get("offset", 0) > held[rel].get("offset", 0):
-                    held[rel] = u
-        for rel in sizes:
-            if rel in held:
-                fs = st.files.setdefault(rel, FileState(bytes=sizes[rel]))
-                fs.url = urljoin(self.server_url, held[rel]["url"])
-                fs.done = held[rel].get("offset") == sizes[rel]
-            else:
-                st.files.pop(rel, None)             # never created, expired, or already gone
+        adopt_server_listing(st, listed, sizes, hashes, self.server_url)
         self._save(st, force=True)
         self._with_body = True
 
@@ -431,19 +397,3 @@ def _json_or_empty(text: str) -> dict:
     except ValueError:
         return {}
     return v if isinstance(v, dict) else {}
-
-
-def delete_delivered(bundle: Path, st: UploadState) -> int:
-    """Delete the content files the server confirmed, keeping manifest.json and upload.json as a receipt."""
-    if not st.delivered:
-        raise UploadError(f"{bundle}: not confirmed as delivered; nothing deleted")
-    n = 0
-    for rel in st.confirmed:
-        p = bundle / rel
-        if p.is_file():
-            p.unlink()
-            n += 1
-    for dirpath, dirnames, filenames in os.walk(bundle, topdown=False):
-        if Path(dirpath) != bundle and not os.listdir(dirpath):
-            os.rmdir(dirpath)
-    return n

@@ -11,6 +11,7 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from urllib.parse import urljoin
 
 from rover.errors import BundleError
 
@@ -74,3 +75,27 @@ def save_state(bundle: Path, st: UploadState, durable: bool = False) -> None:
             os.fsync(fd)
         finally:
             os.close(fd)
+
+
+def adopt_server_listing(st: UploadState, listed: list[dict], sizes: dict[str, int], hashes: dict[str, str],
+                         server_url: str) -> None:
+    """Make ``st`` agree with the server's list of this bundle's uploads (``GET .../uploads``).
+
+    Files the server has get its URL (also those whose URL was never saved); files it lacks
+    lose theirs (never created, or expired) and are sent afresh.
+    """
+    held: dict[str, dict] = {}
+    for u in listed:
+        if not isinstance(u, dict):
+            continue
+        rel = u.get("path")
+        if rel in sizes and u.get("length") == sizes[rel] and u.get("sha256") in ("", hashes[rel]):
+            if rel not in held or u.get("offset", 0) > held[rel].get("offset", 0):
+                held[rel] = u
+    for rel in sizes:
+        if rel in held:
+            fs = st.files.setdefault(rel, FileState(bytes=sizes[rel]))
+            fs.url = urljoin(server_url, held[rel]["url"])
+            fs.done = held[rel].get("offset") == sizes[rel]
+        else:
+            st.files.pop(rel, None)
