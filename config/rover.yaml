@@ -69,7 +69,7 @@ vision:
     enhance_sharpen: 0.5  # weight of the Laplacian sharpening term (range [0.0, 5.0])
     register_scale: 0.4  # SIFT runs on the bird's-eye view resized by this factor (range [0.1, 1.0])
     sift_features: 500  # SIFT keypoints per frame (range [50, 5000])
-    keyframe_m: 0.2  # frames register to a keyframe until it lies this far behind (fewer links in the chain = less drift) (range [0.0, 2.0])
+    keyframe_m: 0.3  # frames register to a keyframe until it lies this far behind (fewer links in the chain = less drift) (range [0.0, 2.0])
     min_inliers: 20  # fewer RANSAC inliers = rejected registration, odometry used (range [6, 1000])
     max_disagreement_mm: 25.0  # registration further than this from the odometry prediction is rejected (range [1.0, 500.0])
     blend_sigma_px: 6.0  # width of the Gaussian alpha ramp at the stitching frontier (range [0.5, 100.0])
