@@ -32,9 +32,19 @@ def val_stems(split: Path) -> list[str]:
     return [Path(str(n)).stem for n in d[key]]
 
 
-def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg) -> dict:
+def yolo_seed_function(confidence: float):
+    """The shipped model through TiledDetector at another minimum confidence (an under-trained
+    model scores below the method's 0.3)."""
+    from tools.eval import DEFAULT_MODEL
+    from vision.tiling import TiledDetector
+    from vision.yolo_seg import YoloSegModel, instances_to_mask
+    det = TiledDetector(YoloSegModel(DEFAULT_MODEL, confidence=confidence, threads=1), min_confidence=confidence)
+    return lambda img, truth: instances_to_mask(det.detect(img), img.shape[:2]) > 0
+
+
+def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg, yolo_confidence: float | None = None) -> dict:
     from tools.calibrate_hfr import read_pair, seed_function
-    make_seed = seed_function(seeds)
+    make_seed = yolo_seed_function(yolo_confidence) if seeds == "yolo" and yolo_confidence else seed_function(seeds)
     classical = None
     try:
         from vision.refine_variants import base_detector
@@ -214,13 +224,15 @@ def main(argv=None) -> int:
     ap.add_argument("--sim-variant", default="yolo+hfr", help="rover-hfr variant on the simulated run")
     ap.add_argument("--memory", default="", help="comma-separated strip lengths (m) for the peak-RSS runs")
     ap.add_argument("--no-photos", action="store_true", help="skip the photograph accuracy part")
+    ap.add_argument("--yolo-confidence", type=float, default=None,
+                    help="with --seeds yolo: minimum instance confidence (default: the method's 0.3)")
     a = ap.parse_args(argv)
     import onnxruntime  # noqa: F401  (fail early if missing)
     cv2.setNumThreads(1)
     cfg = load_hfr_config()
-    res = {"seeds": a.seeds, "k1": cfg.morphology.k1, "k2": cfg.morphology.k2}
+    res = {"seeds": a.seeds, "yolo_confidence": a.yolo_confidence, "k1": cfg.morphology.k1, "k2": cfg.morphology.k2}
     if not a.no_photos:
-        res.update(photo_accuracy(a.data, val_stems(a.split), a.seeds, cfg))
+        res.update(photo_accuracy(a.data, val_stems(a.split), a.seeds, cfg, a.yolo_confidence))
         print("| variant | P | R | F1 | IoU | P@2px | R@2px | F1@2px | IoU@2px | clDice | states |")
         print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
         for n, r in res["variants"].items():
