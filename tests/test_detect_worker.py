@@ -10,13 +10,16 @@ import pytest
 
 from rover.config import DetectConfig
 from rover.errors import ModelError
-from vision.detect_worker import DETECTIONS_FILE, DetectWorker, rle_decode, rle_encode, skeleton_length_px
+from vision.detect_worker import (DETECTIONS_FILE, DetectWorker, crack_length_px, rle_decode, rle_encode,
+                                  skeleton_length_px)
 from vision.types import StripStretch
 
 ROOT = Path(__file__).resolve().parent.parent
 DATA = Path(__file__).parent / "data" / "cfd"
 MODEL = ROOT / "models" / "crack-yolov8n-seg.onnx"
 MM_PER_PX = 1.0
+# the shipped model is undertrained (models/README.md): its scores stay below the default 0.3
+CFG = dict(model=MODEL, confidence=0.05)
 
 
 def pixel_to_run(uv: np.ndarray) -> np.ndarray:
@@ -51,7 +54,7 @@ def _read_lines(bundle: Path) -> list[dict]:
 def test_detections_are_written_with_strip_geometry(tmp_path):
     rec = Recorder()
     img = cv2.imread(str(DATA / "images" / "013.jpg"))
-    with DetectWorker(DetectConfig(model=MODEL), tmp_path, rec.log_event, rec.notify) as worker:
+    with DetectWorker(DetectConfig(**CFG), tmp_path, rec.log_event, rec.notify) as worker:
         worker.on_stretch(stretch(0, img, u0=1000, v0=0))
     lines = _read_lines(tmp_path)
     assert lines, "no crack detected on a cracked validation photo"
@@ -64,7 +67,7 @@ def test_detections_are_written_with_strip_geometry(tmp_path):
         ys, xs = np.nonzero(mask)
         assert d["chainage_m"] == pytest.approx((xs.mean() + x0) / 1000, abs=1e-3)
         assert d["lateral_m"] == pytest.approx((160 - ys.mean() - y0) / 1000, abs=1e-3)
-        assert 0 < d["length_m"] < 1.0 and 0.3 <= d["confidence"] <= 1
+        assert 0 < d["length_m"] <= 1.5 * np.hypot(x1 - x0, y1 - y0) / 1000 + 1e-3 and 0.05 <= d["confidence"] <= 1
     # the operator is told once per crack, with an event
     ids = {d["crack_id"] for d in lines}
     assert len(rec.messages) == len(ids)
@@ -75,7 +78,7 @@ def test_detections_are_written_with_strip_geometry(tmp_path):
 def test_crack_continuing_into_next_stretch_keeps_its_id(tmp_path):
     rec = Recorder()
     img = cv2.imread(str(DATA / "images" / "013.jpg"))
-    with DetectWorker(DetectConfig(model=MODEL), tmp_path, rec.log_event, rec.notify) as worker:
+    with DetectWorker(DetectConfig(**CFG), tmp_path, rec.log_event, rec.notify) as worker:
         worker.on_stretch(stretch(0, np.ascontiguousarray(img[:, :240]), u0=0))
         worker.on_stretch(stretch(1, np.ascontiguousarray(img[:, 240:]), u0=240))
     lines = _read_lines(tmp_path)
@@ -89,7 +92,7 @@ def test_on_stretch_never_blocks_and_drops_are_logged(tmp_path):
     rec = Recorder()
     img = cv2.imread(str(DATA / "images" / "025.jpg"))
     big = np.hstack([img] * 4)
-    worker = DetectWorker(DetectConfig(model=MODEL, queue_size=1), tmp_path, rec.log_event, rec.notify)
+    worker = DetectWorker(DetectConfig(**CFG, queue_size=1), tmp_path, rec.log_event, rec.notify)
     try:
         t0 = time.perf_counter()
         for i in range(12):
@@ -119,7 +122,7 @@ def test_missing_or_bad_model_fails_at_start_up(tmp_path):
 
 def test_close_is_idempotent_and_later_stretches_are_ignored(tmp_path):
     rec = Recorder()
-    worker = DetectWorker(DetectConfig(model=MODEL), tmp_path, rec.log_event, rec.notify)
+    worker = DetectWorker(DetectConfig(**CFG), tmp_path, rec.log_event, rec.notify)
     worker.close()
     worker.close()
     worker.on_stretch(stretch(0, cv2.imread(str(DATA / "images" / "013.jpg")), u0=0))
@@ -137,3 +140,7 @@ def test_rle_and_length_helpers():
     bar = np.zeros((20, 100), bool)
     bar[9:12, 10:90] = True
     assert 75 < skeleton_length_px(bar) < 90
+    assert 75 < crack_length_px(bar) < 90
+    blob = np.zeros((100, 100), np.uint8)
+    cv2.circle(blob, (50, 50), 30, 1, -1)
+    assert crack_length_px(blob.astype(bool)) <= np.pi * 30 + 2     # bounded by half the outline

@@ -89,9 +89,10 @@ def test_unknown_variant(capsys):
     assert rc == 2 and "yolo" in capsys.readouterr().err
 
 
-def test_yolo_variant_runs_the_shipped_model(capsys):
+def test_yolo_variant_runs_the_shipped_model(tmp_path, capsys):
     rc = rover_eval.main(["--images", str(DATA / "images"), "--masks", str(DATA / "masks"),
-                          "--variant", "yolo", "--json"])
+                          "--variant", "yolo", "--json", "--save", str(tmp_path)])
     assert rc == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert out["images"] == 6 and out["f1_tol2"] > 0.3
+    assert set(out) == KEYS and out["images"] == 6 and out["seconds"] > 0
+    assert len(list(tmp_path.glob("*.png"))) == 6

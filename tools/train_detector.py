@@ -88,7 +88,7 @@ def train(args: argparse.Namespace) -> dict:
     CrackSegTrainer.loss_options = loss_opts
     overrides = dict(
         model=args.arch, data=str(data_yaml), task="segment", epochs=args.epochs, imgsz=args.imgsz,
-        batch=args.batch, workers=args.workers, device="cpu", pretrained=False, amp=False, plots=False,
+        batch=args.batch, workers=args.workers, device="cpu", pretrained=args.arch if args.arch.endswith(".pt") else False, amp=False, plots=False,
         val=False, project=str(work.resolve()), name=args.name, exist_ok=True, seed=args.seed,
         deterministic=False, mask_ratio=4, overlap_mask=True, close_mosaic=args.close_mosaic, time=args.hours or None,
         # strong augmentation: any orientation, flips, brightness/contrast, scale and crops (mosaic)

@@ -50,6 +50,22 @@ def rle_decode(counts: list[int], shape: tuple[int, int]) -> np.ndarray:
     return flat.reshape(shape)
 
 
+def crack_length_px(mask: np.ndarray) -> float:
+    """Length estimate of a crack mask: its centreline, bounded by half its outline.
+
+    The morphological skeleton of a thin crack is its centreline; that of a fat or ragged blob
+    branches and overcounts, so it is bounded by half the outer perimeter (equal for a thin line)
+    and by 1.5 box diagonals (a crack meanders, but not that much).
+    """
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return 0.0
+    half_outline = sum(cv2.arcLength(c, True) for c in contours) / 2.0
+    ys, xs = np.nonzero(mask)
+    diagonal = float(np.hypot(xs.max() - xs.min() + 1, ys.max() - ys.min() + 1))
+    return min(skeleton_length_px(mask), half_outline, 1.5 * diagonal)
+
+
 def skeleton_length_px(mask: np.ndarray) -> float:
     """Centreline length of a mask in pixels (morphological skeleton, diagonal steps count sqrt 2)."""
     img = np.pad(mask.astype(np.uint8), 1)
@@ -167,7 +183,7 @@ class DetectWorker:
         ys, xs = np.nonzero(inst.mask)
         centroid = np.array([[xs.mean() + x0, ys.mean() + y0]])
         run_xy = stretch.pixel_to_run(centroid)[0]
-        length_m = skeleton_length_px(inst.mask) * stretch.mm_per_px / 1000.0
+        length_m = crack_length_px(inst.mask) * stretch.mm_per_px / 1000.0
         return {"t_ns": int(stretch.t_ns), "stretch": int(stretch.index), "crack_id": crack_id,
                 "bbox_px": [x0, y0, x1, y1],
                 "mask": {"format": "rle", "size": [y1 - y0, x1 - x0], "counts": rle_encode(inst.mask)},
