@@ -96,6 +96,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--split", type=Path, default=ROOT / "models" / "split.json")
     ap.add_argument("--model", type=Path, default=ROOT / "models" / "crack-yolov8n-seg.onnx")
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--diag-confidence", type=float, nargs="*", default=[0.1, 0.05],
+                    help="also score yolo at these confidence floors (diagnostic)")
     ap.add_argument("--strip-width-px", type=int, default=800, help="0.8 m at 1 mm/px (stitch half_width_m 0.4)")
     ap.add_argument("--distance-m", type=float, default=6.2)
     ap.add_argument("--stretch-px", type=int, default=1024, help="stitch.stretch_px")
@@ -110,6 +112,15 @@ def main(argv: list[str] | None = None) -> int:
             out[name] = {k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()}
             print(f"{name:9s} exact F1 {r['f1']:.3f} IoU {r['iou']:.3f} | 2-px F1 {r['f1_tol2']:.3f} "
                   f"IoU {r['iou_tol2']:.3f} | {r['images'] / r['seconds']:.1f} img/s")
+        for conf in args.diag_confidence:
+            # diagnostic only: the on-board floor is DetectConfig.confidence (0.3)
+            from vision.tiling import TiledDetector
+            from vision.yolo_seg import instances_to_mask
+            det = TiledDetector(YoloSegModel(args.model, confidence=conf, threads=1), min_confidence=conf)
+            r = rover_eval.evaluate(images_dir, masks_dir, lambda im: instances_to_mask(det.detect(im), im.shape[:2]))
+            out[f"yolo@{conf:g}"] = {k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()}
+            print(f"yolo@{conf:<4g} exact F1 {r['f1']:.3f} IoU {r['iou']:.3f} | 2-px F1 {r['f1_tol2']:.3f} "
+                  f"IoU {r['iou_tol2']:.3f} (diagnostic confidence floor)")
         photos = [cv2.imread(str(p)) for p in sorted(images_dir.iterdir())]
     model = YoloSegModel(args.model, threads=1)
     blank = np.full((model.input_h, model.input_w, 3), LETTERBOX_FILL, np.uint8)

@@ -144,7 +144,7 @@ def write_model_card(path: Path, record: dict, split: dict, bench: dict | None, 
     if bench:
         lines += ["## Metrics on the held-back split (`python -m bench.bench_detect`)", "",
                   "| variant | P | R | F1 | IoU | P 2px | R 2px | F1 2px | IoU 2px |", "|---|---|---|---|---|---|---|---|---|"]
-        for name in ("yolo", "classical"):
+        for name in ["yolo", "classical"] + sorted(k for k in bench if k.startswith("yolo@")):
             m = bench[name]
             lines.append(f"| {name} | " + " | ".join(f"{m[k]:.3f}" for k in (
                 "precision", "recall", "f1", "iou", "precision_tol2", "recall_tol2", "f1_tol2", "iou_tol2")) + " |")
