@@ -78,6 +78,10 @@ def train(args: argparse.Namespace) -> dict:
     from tools.yolo_losses import CrackSegTrainer, LossOptions
 
     torch.set_num_threads(args.threads)
+    # Ultralytics resets torch to cpu_count - 1 threads when it selects the CPU (1 on a
+    # 2-core machine), which halved training speed here: make it use what we asked for.
+    import ultralytics.utils.torch_utils as yolo_torch_utils
+    yolo_torch_utils.NUM_THREADS = args.threads
     split = make_split(Path(args.data) / "images", args.val_count, args.seed)
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
