@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from rover.config import DetectConfig
-from rover.errors import ModelError
+from rover.errors import ModelError, VisionError
 from vision.detect_worker import (DETECTIONS_FILE, DetectWorker, crack_length_px, rle_decode, rle_encode,
                                   skeleton_length_px)
 from vision.types import StripStretch
@@ -144,3 +144,32 @@ def test_rle_and_length_helpers():
     blob = np.zeros((100, 100), np.uint8)
     cv2.circle(blob, (50, 50), 30, 1, -1)
     assert crack_length_px(blob.astype(bool)) <= np.pi * 30 + 2     # bounded by half the outline
+
+
+def test_a_detector_failure_reaches_the_caller_instead_of_being_swallowed(tmp_path):
+    rec = Recorder()
+    img = cv2.imread(str(DATA / "images" / "013.jpg"))
+    worker = DetectWorker(DetectConfig(**CFG), tmp_path, rec.log_event, rec.notify)
+
+    def broken(*_a, **_k):                      # e.g. onnxruntime failing mid-run
+        raise RuntimeError("inference session lost")
+
+    worker.detector.detect = broken
+    worker.on_stretch(stretch(0, img, u0=0))
+    deadline = time.monotonic() + 10
+    while worker.error is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    with pytest.raises(VisionError, match="inference session lost"):
+        worker.on_stretch(stretch(1, img, u0=480))
+    worker.close()                              # raised once already: close() cleans up quietly
+    assert any(e.get("event") == "fault" for e in rec.events)
+
+
+def test_a_failure_on_the_last_stretch_is_raised_at_close(tmp_path):
+    rec = Recorder()
+    img = cv2.imread(str(DATA / "images" / "013.jpg"))
+    worker = DetectWorker(DetectConfig(**CFG), tmp_path, rec.log_event, rec.notify)
+    worker.detector.detect = lambda *_a, **_k: (_ for _ in ()).throw(RuntimeError("boom"))
+    worker.on_stretch(stretch(0, img, u0=0))
+    with pytest.raises(VisionError, match="boom"):
+        worker.close()

@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from rover.config import DetectConfig
+from rover.errors import VisionError
 from vision.tiling import TiledDetector, _touching
 from vision.types import StripStretch
 from vision.yolo_seg import Instance, YoloSegModel
@@ -100,6 +101,7 @@ class DetectWorker:
         self._next_crack_id = 1
         self.counts = {"stretches": 0, "dropped": 0, "instances": 0, "cracks": 0, "busy_s": 0.0}
         self.error: BaseException | None = None
+        self._error_raised = False
         self._closed = False
         w, h = model.input_size
         self.log_event({"event": "note", "message": f"detector ready: {cfg.model} ({w}x{h} input)"})
@@ -107,7 +109,11 @@ class DetectWorker:
         self._thread.start()
 
     def on_stretch(self, stretch: StripStretch) -> None:
-        """Hand a finished stretch over; never blocks (a full queue drops it, logged)."""
+        """Hand a finished stretch over; never blocks (a full queue drops it, logged).
+
+        A failure of the detector thread is raised here (and at close), so the daemon
+        faults on it instead of driving on believing it detects."""
+        self._raise_pending()
         if self._closed:
             return
         try:
@@ -131,10 +137,13 @@ class DetectWorker:
             t0 = time.perf_counter()
             try:
                 self._process(stretch)
-            except Exception as e:  # keep detecting later stretches; the fault is on record
+            except Exception as e:  # handed to the caller by on_stretch()/close()
                 self.error = e
                 self.log_event({"event": "fault", "error": type(e).__name__,
                                 "message": f"detector failed on stretch {stretch.index}: {e}"})
+                with self._lock:
+                    self.counts["stretches"] += 1
+                return
             with self._lock:
                 self.counts["stretches"] += 1
                 self.counts["busy_s"] += time.perf_counter() - t0
@@ -204,6 +213,12 @@ class DetectWorker:
         self._out.close()
         self.detector.close()
         self.log_event({"event": "note", "message": "detector closed", **self.status()})
+        self._raise_pending()
+
+    def _raise_pending(self) -> None:
+        if self.error is not None and not self._error_raised:
+            self._error_raised = True
+            raise VisionError(f"crack detector failed: {type(self.error).__name__}: {self.error}") from self.error
 
     def __enter__(self) -> "DetectWorker":
         return self
