@@ -18,6 +18,7 @@ from typing import Iterator
 import numpy as np
 
 from rover.errors import BundleError
+from rover.fileio import write_atomic
 
 FORMAT_NAME = "rover-bundle"
 FORMAT_VERSION = 1
@@ -189,12 +190,7 @@ def write_manifest(root: Path, meta: dict) -> dict:
     """Hash every file and write manifest.json atomically; returns the manifest."""
     root = Path(root)
     man = {"format": FORMAT_NAME, "version": FORMAT_VERSION, **meta, "files": file_table(root)}
-    tmp = root / (MANIFEST + ".tmp")
-    with tmp.open("w") as fh:
-        json.dump(man, fh, indent=1, sort_keys=False)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, root / MANIFEST)
+    write_atomic(root / MANIFEST, json.dumps(man, indent=1))
     return man
 
 

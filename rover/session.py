@@ -31,6 +31,7 @@ import yaml
 from drivers.base import Frame, Odometry, Pose
 from rover.bundle import write_manifest
 from rover.errors import BundleError, DiskFullError
+from rover.fileio import write_atomic
 
 log = logging.getLogger(__name__)
 
@@ -45,15 +46,6 @@ def utc_now() -> dt.datetime:
 
 def utc_iso(t: dt.datetime) -> str:
     return t.strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name("." + path.name + ".tmp")
-    with tmp.open("w") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
 
 
 class _AppendLog:
@@ -108,8 +100,8 @@ class BundleWriter:
         self.frame_bytes = 0
         self.closed = False
         self.manifest: dict | None = None
-        _atomic_write_text(self.path / "camera.yaml", yaml.safe_dump(camera_model.to_dict(), sort_keys=False))
-        _atomic_write_text(self.path / "config.yaml", yaml.safe_dump(config, sort_keys=False))
+        write_atomic(self.path / "camera.yaml", yaml.safe_dump(camera_model.to_dict(), sort_keys=False))
+        write_atomic(self.path / "config.yaml", yaml.safe_dump(config, sort_keys=False))
         self._frames = _AppendLog(self.path / "frames.csv", FRAMES_HEADER)
         self._speed = _AppendLog(self.path / "speed.csv", SPEED_HEADER)
         self._pose = _AppendLog(self.path / "pose.csv", POSE_HEADER)

@@ -81,8 +81,8 @@ def _refresh_manifest_strip(root: Path) -> None:
     Other entries are not re-hashed, so a damaged frame still shows in `rover bundle check`.
     """
     import json
-    import os
     from rover.bundle import MANIFEST, content_files, sha256_file
+    from rover.fileio import write_atomic
     p = root / MANIFEST
     if not p.is_file():
         return
@@ -96,12 +96,7 @@ def _refresh_manifest_strip(root: Path) -> None:
         if rel.startswith("strip/"):
             files[rel] = {"sha256": sha256_file(f), "bytes": f.stat().st_size}
     man["files"] = dict(sorted(files.items()))
-    tmp = root / (MANIFEST + ".tmp")
-    with tmp.open("w") as fh:
-        json.dump(man, fh, indent=1)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, p)
+    write_atomic(p, json.dumps(man, indent=1))
 
 
 def export_mosaic(bundle: str | Path, out: str | Path, scale: float = 1.0) -> tuple[int, int]:

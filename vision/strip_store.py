@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections import OrderedDict
 from pathlib import Path
 from typing import Iterator
@@ -19,6 +18,7 @@ import cv2
 import numpy as np
 
 from rover.errors import BundleError, VisionError
+from rover.fileio import write_atomic
 
 STRIP_DIR = "strip"
 FORMAT = "rover-strip"
@@ -27,15 +27,6 @@ VERSION = 1
 
 def _tile_name(tu: int, tv: int) -> str:
     return f"u{tu:+05d}_v{tv:+05d}.png"
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name("." + path.name + ".tmp")
-    with tmp.open("wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
 
 
 class RunMapping:
@@ -192,7 +183,7 @@ class StripStore:
         ok, buf = cv2.imencode(".png", tile, [cv2.IMWRITE_PNG_COMPRESSION, 1])
         if not ok:
             raise VisionError(f"cannot encode strip tile {key}")
-        _atomic_write_bytes(self.tiles_dir / _tile_name(*key), buf.tobytes())
+        write_atomic(self.tiles_dir / _tile_name(*key), buf.tobytes())
         self._dirty.discard(key)
 
     def _tile_range(self, u0: int, v0: int, u1: int, v1: int):
@@ -263,7 +254,7 @@ class StripStore:
                 "tile_files": "tiles/u{tu:+05d}_v{tv:+05d}.png", "tiles": [list(k) for k in sorted(self._tiles)],
                 "extent": list(self._extent) if self._extent else None,
                 "to_run": self.mapping.to_dict(), "info": self.info}
-        _atomic_write_bytes(self.root / "strip.json", json.dumps(meta, indent=1).encode())
+        write_atomic(self.root / "strip.json", json.dumps(meta, indent=1).encode())
 
     def flush(self) -> None:
         """Write every changed tile, then strip.json (so the index never names a tile not on disk)."""
