@@ -1,4 +1,5 @@
 """Faults: lost motor link, camera stall, full disk, bad vision config -> motors stopped, bundle closed, FAULT."""
+import contextlib
 import shutil
 import subprocess
 import sys
@@ -77,13 +78,22 @@ def test_bundle_size_limit_is_a_disk_full_fault(tmp_path):
     _assert_fault_closed(bundle, "DiskFullError")
 
 
-def test_tiny_filesystem_fills_up_and_faults_with_the_bundle_sound(tmp_path):
-    mnt = tmp_path / "tiny"
+
+@contextlib.contextmanager
+def tiny_tmpfs(mnt, size: str):
+    """A real filesystem of ``size`` mounted at ``mnt`` (skips where mounting is not allowed)."""
     mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(mnt)], capture_output=True, text=True)
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mnt)],
+                       capture_output=True, text=True)
     if r.returncode != 0:
         pytest.skip(f"cannot mount a tiny filesystem here: {r.stderr.strip()}")
     try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+def test_tiny_filesystem_fills_up_and_faults_with_the_bundle_sound(tmp_path):
+    with tiny_tmpfs(tmp_path / "tiny", "3m") as mnt:
         cfg = fast_config(tmp_path, run={"out_dir": str(mnt / "runs"), "min_free_mb": 1.0},
                           camera={"width": 320, "height": 240, "jpeg_quality": 100})
         with DaemonThread(cfg) as dt:
@@ -92,8 +102,6 @@ def test_tiny_filesystem_fills_up_and_faults_with_the_bundle_sound(tmp_path):
         assert isinstance(dt.error, DiskFullError) and "min_free_mb" in str(dt.error)
         assert shutil.disk_usage(mnt).free > 0
         _assert_fault_closed(bundle, "DiskFullError")
-    finally:
-        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
 
 
 def test_no_run_starts_without_free_space(tmp_path):
@@ -167,12 +175,7 @@ def test_rover_run_exits_non_zero_on_a_fault_and_zero_on_sigterm(tmp_path):
 
 
 def test_enospc_mid_frame_is_a_disk_full_fault_and_repair_works_once_there_is_room(tmp_path):
-    mnt = tmp_path / "full"
-    mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)], capture_output=True, text=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tiny filesystem here: {r.stderr.strip()}")
-    try:
+    with tiny_tmpfs(tmp_path / "full", "2m") as mnt:
         cfg = fast_config(tmp_path, run={"out_dir": str(mnt / "runs"), "min_free_mb": 0.0},
                           camera={"width": 320, "height": 240, "jpeg_quality": 100})
         with DaemonThread(cfg) as dt:
@@ -187,5 +190,3 @@ def test_enospc_mid_frame_is_a_disk_full_fault_and_repair_works_once_there_is_ro
         repair_bundle(bundle)
         assert check_bundle(bundle) == []
         assert len(BundleReader(bundle).frames()) == len(frames)
-    finally:
-        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)

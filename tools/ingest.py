@@ -108,10 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = config_from_args(args)
         tokens = TokenStore.load(cfg.tokens)
         asyncio.run(serve(cfg, tokens))
-    except RoverError as e:
-        print(f"rover-ingest: error: {e}", file=sys.stderr)
-        return 1
-    except OSError as e:
+    except (RoverError, OSError) as e:
         print(f"rover-ingest: error: {e}", file=sys.stderr)
         return 1
     return 0
