@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import AsyncIterator
 
 from rover.errors import DiskFullError, ProtocolError
+from rover.fileio import write_atomic
 
 
 class Refused(ProtocolError):
@@ -52,17 +53,7 @@ class UploadInfo:
 
 
 def write_json_atomic(path: Path, obj: object, durable: bool = False) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        with tmp.open("w") as fh:
-            json.dump(obj, fh)
-            if durable:
-                fh.flush()
-                os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    write_atomic(path, json.dumps(obj), durable=durable)
 
 
 def _hash_file(path: Path) -> str:

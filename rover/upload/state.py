@@ -14,6 +14,7 @@ from pathlib import Path
 from urllib.parse import urljoin
 
 from rover.errors import BundleError
+from rover.fileio import write_atomic
 
 STATE_FILE = "upload.json"
 
@@ -62,13 +63,7 @@ def load_state(bundle: Path) -> UploadState | None:
 def save_state(bundle: Path, st: UploadState, durable: bool = False) -> None:
     """Replace upload.json atomically; ``durable`` also survives a power loss (the delivered state)."""
     p = Path(bundle) / STATE_FILE
-    tmp = p.with_name(f".{STATE_FILE}.tmp")
-    with tmp.open("w") as fh:
-        json.dump(asdict(st), fh, indent=1)
-        if durable:
-            fh.flush()
-            os.fsync(fh.fileno())
-    os.replace(tmp, p)
+    write_atomic(p, json.dumps(asdict(st), indent=1), durable=durable)
     if durable:
         fd = os.open(p.parent, os.O_RDONLY | os.O_DIRECTORY)
         try:
