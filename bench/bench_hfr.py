@@ -110,6 +110,7 @@ def sim_run(distance_m: float, variant: str) -> dict:
     from drivers.sim.truth import load_truth
     from rover.config import load_config
     from tools.hfr import HfrOptions, run_hfr
+    from vision.crack_joining import JoinRule
     from vision.cli import stitch_bundle
     from vision.strip_store import StripStore
     cfg = load_config(None, {"sim": {"road": {"length_m": distance_m + 3}}})
@@ -136,7 +137,10 @@ def sim_run(distance_m: float, variant: str) -> dict:
         # the strip's lateral band only (the camera does not see the whole road width)
         tv = truth.ground_to_texture_px(np.array([[x0, xy0[1]], [x0, xy1[1]]]), x0)[:, 1]
         band = mask[int(max(tv.min(), 0)):int(min(tv.max(), mask.shape[0]))]
-        s = M.measure_cracks(band, min_length_px=30 / r_mm)
+        opts = HfrOptions()
+        join = JoinRule(gap_px=opts.join_gap_mm / r_mm, max_angle_deg=opts.join_angle_deg)
+        # the truth counted by the same logical-crack rule as rover-hfr's output
+        s = M.measure_cracks(band, min_length_px=opts.min_length_mm / r_mm, join=join)
         out["truth"] = {"count": s.count, "total_length_m": round(s.total_length_px * r_mm / 1000, 3),
                         "mean_width_mm": round(s.mean_width_px * r_mm, 2), "max_width_mm": round(s.max_width_px * r_mm, 2)}
         out["hfr"] = {k: met["run"][k] for k in ("count", "total_length_m", "mean_width_mm", "max_width_mm")}

@@ -23,6 +23,7 @@ import numpy as np
 from rover.errors import BundleError, ModelError, RoverError
 from vision import metrics as M
 from vision.hfr.bundle_seeds import DetectionSeeds, DetectorSeeds, InstanceDetectorSeeds, NoSeeds, SeedSource
+from vision.crack_joining import JoinRule
 from vision.hfr.crack_index import Crack, CrackIndex
 from vision.hfr.refine import HfrConfig, load_hfr_config, refine
 from vision.refine_variants import VARIANT_PLAN
@@ -41,6 +42,8 @@ class HfrOptions:
     preview_row_px: int = 1600
     bin_mm: float = 10.0
     min_length_mm: float = 30.0
+    join_gap_mm: float = 50.0          # aligned fragments this far apart are one crack (0 = off)
+    join_angle_deg: float = 35.0
 
 
 @dataclass
@@ -134,7 +137,8 @@ def run_hfr(bundle: str | Path, opts: HfrOptions | None = None, cfg: HfrConfig |
     (work / "tiles").mkdir(parents=True)
     store = _open_strip(bundle, opts, say, notes)
     mm = store.mm_per_px if store else 1.0
-    index = CrackIndex(bin_px=max(1, round(opts.bin_mm / mm)), min_length_px=opts.min_length_mm / mm)
+    join = JoinRule(gap_px=opts.join_gap_mm / mm, max_angle_deg=opts.join_angle_deg) if opts.join_gap_mm > 0 else None
+    index = CrackIndex(bin_px=max(1, round(opts.bin_mm / mm)), min_length_px=opts.min_length_mm / mm, join=join)
     preview, scale, origin = None, 1.0, (0, 0)
     n_tiles = 0
     seeds_desc = "none"
@@ -297,11 +301,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--overlap-px", type=int, default=64, help="tile overlap, px")
     ap.add_argument("--no-stitch", action="store_true", help="never run the stitcher for a bundle without a strip")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    ap.add_argument("--join-gap-mm", type=float, default=HfrOptions.join_gap_mm,
+                    help="fragments whose ends line up across a gap this long are one crack (0 = off)")
     a = ap.parse_args(argv)
     say = (lambda m: None) if a.quiet else (lambda m: print(f"rover-hfr: {m}", file=sys.stderr))
     try:
         cfg = load_hfr_config(a.config)
-        res = run_hfr(a.bundle, HfrOptions(a.variant, a.overlap_px, not a.no_stitch, not a.quiet), cfg, say)
+        res = run_hfr(a.bundle, HfrOptions(a.variant, a.overlap_px, not a.no_stitch, not a.quiet,
+                                             join_gap_mm=a.join_gap_mm), cfg, say)
     except RoverError as e:
         print(f"rover-hfr: error: {e}", file=sys.stderr)
         return 1

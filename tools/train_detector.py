@@ -88,7 +88,8 @@ def train(args: argparse.Namespace) -> dict:
     data_yaml = build_yolo_dataset(Path(args.data), split, work,
                                    LabelOptions(dilate_px=args.dilate_px, max_length_px=args.max_length_px))
     loss_opts = LossOptions(width_dice_alpha=args.width_dice, width_dice_weight=args.width_dice_weight,
-                            orient_proto_weight=args.orient_proto, blur_p=args.blur_p)
+                            orient_proto_weight=args.orient_proto, blur_p=args.blur_p,
+                            presence_target=args.presence_target)
     CrackSegTrainer.loss_options = loss_opts
     overrides = dict(
         model=args.arch, data=str(data_yaml), task="segment", epochs=args.epochs, imgsz=args.imgsz,
@@ -198,6 +199,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--width-dice", type=float, default=0.0, help="alpha of the width-weighted Dice (0 = off)")
     ap.add_argument("--width-dice-weight", type=float, default=1.0)
     ap.add_argument("--orient-proto", type=float, default=0.0, help="weight of the orientation-filtered prototype loss")
+    ap.add_argument("--presence-target", action="store_true",
+                    help="class target 1 at assigned anchors instead of their box IoU (see tools/yolo_losses)")
     ap.add_argument("--blur-p", type=float, default=0.3, help="probability of blur/noise augmentation")
     ap.add_argument("--work", default="work-tmp/train")
     ap.add_argument("--name", default="crack")

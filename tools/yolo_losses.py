@@ -11,6 +11,11 @@ Imported only by tools.train_detector (needs the ``train`` extra: torch, Ultraly
   and its target are filtered with a bank of oriented line kernels; the L1 difference of the
   responses inside the box is penalised. It rewards masks whose local line orientation and
   continuity match the crack, and costs little where both are empty.
+* Presence target (ours, not the method's): YOLOv8's class target at an assigned anchor is its
+  box IoU with the target. A crack's box is the least meaningful thing about it (where a meandering
+  crack is split into instances is arbitrary), so its IoU stays low and so did the scores (< 0.1
+  after 104 epochs on CFD), below the method's 0.3 aggregation floor. With this option the class
+  target of every assigned anchor is 1: the score says "a crack is here", not "the box is tight".
 * Blur/noise augmentation added to Ultralytics' pipeline (motion blur of a moving rover, defocus,
   sensor noise); it survives ``close_mosaic``, which rebuilds the transforms.
 """
@@ -35,6 +40,7 @@ class LossOptions:
     orient_proto_weight: float = 0.0   # 0 = orientation-filtered prototype loss off
     orient_kernels: int = 8
     blur_p: float = 0.3
+    presence_target: bool = False      # class target 1 at assigned anchors instead of their IoU
 
 
 def centreline_distance(mask: np.ndarray) -> np.ndarray:
@@ -80,6 +86,22 @@ def box_indicator(shape: tuple[int, int, int], xyxy: torch.Tensor) -> torch.Tens
     return crop_mask(torch.ones(shape, device=xyxy.device), xyxy)
 
 
+class _PresenceAssigner:
+    """Wraps Ultralytics' TaskAlignedAssigner: same assignment, target scores 1 where assigned."""
+
+    def __init__(self, assigner):
+        self.assigner = assigner
+
+    def __call__(self, *args, **kwargs):
+        labels, bboxes, scores, fg_mask, gt_idx = self.assigner(*args, **kwargs)
+        return labels, bboxes, (scores > 0).to(scores.dtype), fg_mask, gt_idx
+
+    def __getattr__(self, name):
+        if name == "assigner":  # not set yet (copy/unpickle): no recursion
+            raise AttributeError(name)
+        return getattr(self.assigner, name)
+
+
 class CrackSegLoss(v8SegmentationLoss):
     """Ultralytics' segmentation loss plus the method's optional mask terms."""
 
@@ -87,6 +109,8 @@ class CrackSegLoss(v8SegmentationLoss):
         super().__init__(model)
         self.options = options
         self.kernels = oriented_line_kernels(options.orient_kernels).to(self.device)
+        if options.presence_target:
+            self.assigner = _PresenceAssigner(self.assigner)
 
     def single_mask_loss(self, gt_mask: torch.Tensor, pred: torch.Tensor, proto: torch.Tensor,
                          xyxy: torch.Tensor, area: torch.Tensor) -> torch.Tensor:

@@ -18,6 +18,8 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from vision.crack_joining import JoinRule, aligned_pairs, crack_ends, join_labels
+
 DetectionState = Literal["Success", "Omission", "Noise", "Failure"]
 
 
@@ -249,8 +251,11 @@ class RunSummary:
     cracks: list[CrackMeasure] = field(default_factory=list)
 
 
-def logical_labels(mask: np.ndarray, gap_px: int = 5, min_length_px: float = 10.0) -> tuple[np.ndarray, int]:
-    """Label logical cracks: fragments closer than ``gap_px`` are one crack; short specks dropped."""
+def logical_labels(mask: np.ndarray, gap_px: int = 5, min_length_px: float = 10.0,
+                   join: JoinRule | None = None) -> tuple[np.ndarray, int]:
+    """Label logical cracks: fragments closer than ``gap_px`` are one crack, and with ``join``
+    also fragments whose ends line up across a longer gap (:mod:`vision.crack_joining`);
+    short specks dropped."""
     m = as_bool(mask)
     bridge = m
     if gap_px > 0:
@@ -258,9 +263,12 @@ def logical_labels(mask: np.ndarray, gap_px: int = 5, min_length_px: float = 10.
         bridge = cv2.dilate(m.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))) > 0
     n, lab = cv2.connectedComponents(bridge.astype(np.uint8), connectivity=8)
     lab = np.where(m, lab, 0)
+    if join is not None and n > 2:
+        skel = skeletonize(m)
+        lab = join_labels(lab, aligned_pairs(crack_ends(skel, np.where(skel, lab, 0), join.reach_px), join))
     out = np.zeros(lab.shape, np.int32)
     k = 0
-    for i in range(1, n):
+    for i in np.unique(lab[lab > 0]).tolist():
         part = lab == i
         if not part.any() or skeleton_length_px(part) < min_length_px:
             continue
@@ -290,13 +298,15 @@ def summarize(cracks: list[CrackMeasure]) -> RunSummary:
                       sum(c.branches for c in cracks), list(cracks))
 
 
-def measure_cracks(mask: np.ndarray, gap_px: int = 5, min_length_px: float = 10.0) -> RunSummary:
-    lab, n = logical_labels(mask, gap_px, min_length_px)
+def measure_cracks(mask: np.ndarray, gap_px: int = 5, min_length_px: float = 10.0,
+                   join: JoinRule | None = None) -> RunSummary:
+    lab, n = logical_labels(mask, gap_px, min_length_px, join)
     return summarize([measure_crack(lab == i, i) for i in range(1, n + 1)])
 
 
-def logical_crack_count(mask: np.ndarray, gap_px: int = 5, min_length_px: float = 10.0) -> int:
-    return logical_labels(mask, gap_px, min_length_px)[1]
+def logical_crack_count(mask: np.ndarray, gap_px: int = 5, min_length_px: float = 10.0,
+                        join: JoinRule | None = None) -> int:
+    return logical_labels(mask, gap_px, min_length_px, join)[1]
 
 
 def sci(mask: np.ndarray, gap_px: int = 5, min_length_px: float = 10.0) -> float:

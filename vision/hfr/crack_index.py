@@ -2,8 +2,9 @@
 
 Each tile's refined mask is measured on its core only (the overlap around it gives the
 skeleton and distance transform their context), as *fragments*: one per gap-bridged
-connected component. Fragments touching across a tile border (within the bridging gap)
-are joined with a union-find at the end. Memory holds per fragment only sums, a
+connected component. Fragments touching across a tile border (within the bridging gap),
+and, with a join rule, fragments whose ends line up across a longer gap
+(:mod:`vision.crack_joining`), are joined with a union-find at the end. Memory holds per fragment only sums, a
 chainage profile binned every ``bin_px`` and simplified outlines, never pixels.
 """
 from __future__ import annotations
@@ -14,6 +15,7 @@ import cv2
 import numpy as np
 
 from vision import metrics as M
+from vision.crack_joining import JoinRule, aligned_pairs, crack_ends
 
 
 @dataclass
@@ -85,10 +87,13 @@ class _UnionFind:
 
 
 class CrackIndex:
-    def __init__(self, bin_px: int = 10, gap_px: int = 5, min_length_px: float = 20.0):
+    def __init__(self, bin_px: int = 10, gap_px: int = 5, min_length_px: float = 20.0,
+                 join: JoinRule | None = None):
         self.bin_px = max(1, int(bin_px))
         self.gap_px = gap_px
         self.min_length_px = min_length_px
+        self.join = join
+        self._ends: list[np.ndarray] = []          # (N, 5) per tile, strip px (see crack_ends)
         self.fragments: dict[int, Fragment] = {}
         self._borders: dict[tuple[int, int], dict[str, np.ndarray]] = {}
         self._next = 1
@@ -118,6 +123,12 @@ class CrackIndex:
         if present.size == 0:
             return
         skel = M.skeletonize(m)
+        if self.join is not None:
+            ends = crack_ends(skel, np.where(skel, ids[lab_b], 0), self.join.reach_px, where=core)
+            if len(ends):
+                ends[:, 1] += v0
+                ends[:, 2] += u0
+                self._ends.append(ends)
         dist = M.distance_map(m)
         weights = M.length_weights(skel)
         nb = M.neighbour_count(skel)
@@ -202,6 +213,9 @@ class CrackIndex:
     def finish(self) -> list[Crack]:
         """Cracks joined across tiles, shorter ones dropped, numbered along chainage."""
         uf = self._join_borders()
+        if self.join is not None and self._ends:
+            for a, b in aligned_pairs(np.concatenate(self._ends), self.join):
+                uf.union(a, b)
         merged: dict[int, Fragment] = {}
         for f_id, f in self.fragments.items():
             if f.area_px == 0:
