@@ -1,4 +1,4 @@
-"""Offline rendering of a drive into a minimal bundle with ground truth; the truth reader."""
+"""Offline rendering of a drive into a closed bundle with ground truth; the truth reader."""
 from __future__ import annotations
 
 import json
@@ -34,8 +34,8 @@ def test_bundle_is_readable_by_the_bundle_reader(bundle):
     cam = rd.camera()
     assert (cam.width, cam.height, cam.tilt_deg, cam.height_m) == (256, 192, 30.0, 0.6)
     assert np.abs(cam.dist).sum() > 0                   # a real, distorted lens
-    problems = check_bundle(bundle)
-    assert problems == [f"{bundle / 'manifest.json'}: missing (run `rover bundle repair`)"]
+    assert check_bundle(bundle) == []                   # closed with a manifest, like a daemon run
+    assert rd.manifest()["counts"]["frames"] == len(frames)
 
 
 def test_odometry_carries_bias_and_noise_truth_does_not(bundle):

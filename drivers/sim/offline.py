@@ -11,6 +11,7 @@ about 20 Hz: it is never the truth.
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import csv
 import dataclasses
 import sys
@@ -21,7 +22,9 @@ import numpy as np
 
 from drivers.camera_sim import SimCamera
 from drivers.sim.vehicle import SimVehicle
+from rover.bundle import write_manifest
 from rover.config import RoverConfig, load_config
+from rover.session import utc_iso, utc_now
 from rover.errors import BundleError, ConfigError, RoverError
 
 ODOMETRY_HZ = 20.0
@@ -113,6 +116,12 @@ def render_bundle(cfg: RoverConfig, out_dir: str | Path, distance_m: float, spee
             index += 1
         ffh.flush()
         sfh.flush()
+    # closed like a daemon run, so the bundle checks sound and tools do not take it for a crash
+    stop = utc_now()
+    run_s = (clock.t_ns - T0_NS) / 1e9
+    write_manifest(out, {"vehicle": "sim-offline", "start_utc": utc_iso(stop - dt.timedelta(seconds=run_s)),
+                         "stop_utc": utc_iso(stop), "run_time_s": round(run_s, 3),
+                         "stop_reason": f"rendered {distance_m:g} m", "counts": {"frames": index}})
     return out
 
 
