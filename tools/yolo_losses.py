@@ -21,6 +21,7 @@ Imported only by tools.train_detector (needs the ``train`` extra: torch, Ultraly
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import cv2
@@ -123,15 +124,39 @@ class CrackSegLoss(v8SegmentationLoss):
         inside = box_indicator(tuple(gt_mask.shape), xyxy)
         prob = torch.sigmoid(logits) * inside
         gt_in = gt_mask * inside
+        # Each target is repeated for every anchor assigned to it (about 10): the terms below
+        # work per target (same box, same mask) and inside its box only, which is what made the
+        # method's losses affordable on a CPU (4-5x slower per epoch before).
+        key = torch.cat([xyxy, gt_mask.sum(dim=(1, 2))[:, None]], 1)
+        _, group = torch.unique(key, dim=0, return_inverse=True)
+        firsts = [int(torch.nonzero(group == g)[0]) for g in range(int(group.max()) + 1)]
         if o.width_dice_alpha > 0:
-            w = width_weights(gt_mask, o.width_dice_alpha) * inside
+            w_first = width_weights(gt_mask[firsts], o.width_dice_alpha)
+            w = w_first[group] * inside
             inter = (w * prob * gt_in).sum(dim=(1, 2))
             denom = (w * prob).sum(dim=(1, 2)) + (w * gt_in).sum(dim=(1, 2))
             loss = loss + o.width_dice_weight * (1.0 - (2.0 * inter + 1.0) / (denom + 1.0)).sum()
         if o.orient_proto_weight > 0:
-            resp_p = F.conv2d(prob[:, None], self.kernels, padding=self.kernels.shape[-1] // 2)
-            resp_g = F.conv2d(gt_in[:, None], self.kernels, padding=self.kernels.shape[-1] // 2)
-            diff = ((resp_p - resp_g).abs() * inside[:, None]).sum(dim=(1, 2, 3))
+            pad = self.kernels.shape[-1] // 2
+            h, w_ = gt_mask.shape[1:]
+            terms = []
+            for g, first in enumerate(firsts):
+                rows = torch.nonzero(group == g).flatten()
+                x1, y1, x2, y2 = xyxy[first].tolist()
+                # crop_mask keeps columns c with x1 <= c < x2 (rows alike)
+                c0, c1 = max(0, math.ceil(x1)), min(w_, math.ceil(x2))
+                r0, r1 = max(0, math.ceil(y1)), min(h, math.ceil(y2))
+                if c1 <= c0 or r1 <= r0:
+                    terms.append(prob[rows].sum(dim=(1, 2)) * 0)
+                    continue
+                sp = prob[rows, r0:r1, c0:c1][:, None]
+                sg = gt_in[first, r0:r1, c0:c1][None, None]
+                resp_p = F.conv2d(sp, self.kernels, padding=pad)
+                resp_g = F.conv2d(sg, self.kernels, padding=pad)
+                terms.append((resp_p - resp_g).abs().sum(dim=(1, 2, 3)))
+            diff = torch.zeros(len(group), dtype=prob.dtype, device=prob.device)
+            for g, t in enumerate(terms):
+                diff = diff.index_add(0, torch.nonzero(group == g).flatten(), t)
             norm = inside.sum(dim=(1, 2)).clamp(min=1.0) * self.kernels.shape[0]
             loss = loss + o.orient_proto_weight * (diff / norm / area.clamp(min=1e-3) ** 0.5).sum()
         return loss
