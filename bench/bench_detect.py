@@ -6,7 +6,9 @@
    models/split.json (never trained on), same run, same images.
 2. Per-image time at the model's input size with onnxruntime intra_op_num_threads=1: the bare
    session run and the full predict (letterbox, NMS, masks), against the classical baseline.
-3. Sustained on-board rate: a strip (``--strip-width-px`` wide, real CFD photos side by side,
+3. False alarms on sound pavement: the same photographs with their cracks painted out
+   (drivers.sim.road.remove_crack): images with any detection, flagged pixels per megapixel.
+4. Sustained on-board rate: a strip (``--strip-width-px`` wide, real CFD photos side by side,
    1 mm/px) cut into stretches of ``--stretch-px`` columns is fed to a DetectWorker as a 0.5 m/s
    drive would; reports seconds of detection per second of driving (< 1 keeps up).
 """
@@ -90,6 +92,20 @@ def sustained_rate(model_path: Path, photos: list[np.ndarray], strip_width_px: i
             "dropped": counts["dropped"], "instances": counts["instances"]}
 
 
+def crack_free_alarms(photos: list[np.ndarray], masks: list[np.ndarray]) -> dict:
+    """False alarms of the shipped yolo and classical variants on the photos with cracks painted out."""
+    from drivers.sim.road import remove_crack
+    clean = [remove_crack(img, m) for img, m in zip(photos, masks)]
+    mpix = sum(img.shape[0] * img.shape[1] for img in clean) / 1e6
+    out = {"images": len(clean)}
+    for name in ("yolo", "classical"):
+        seg = rover_eval.VARIANTS[name]()
+        flagged = [int((seg(img) > 0).sum()) for img in clean]
+        out[name] = {"images_with_alarm": sum(f > 0 for f in flagged),
+                     "alarm_px_per_mp": round(sum(flagged) / mpix, 1)}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "cfd")
@@ -122,6 +138,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"yolo@{conf:<4g} exact F1 {r['f1']:.3f} IoU {r['iou']:.3f} | 2-px F1 {r['f1_tol2']:.3f} "
                   f"IoU {r['iou_tol2']:.3f} (diagnostic confidence floor)")
         photos = [cv2.imread(str(p)) for p in sorted(images_dir.iterdir())]
+        masks = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) > 127 for p in sorted(masks_dir.iterdir())]
+        out["crack_free"] = crack_free_alarms(photos, masks)
+        print(f"crack-free pavement: {json.dumps(out['crack_free'])}")
     model = YoloSegModel(args.model, threads=1)
     blank = np.full((model.input_h, model.input_w, 3), LETTERBOX_FILL, np.uint8)
     t_session = time_per_image(lambda img: model._run(img), [blank], args.repeats * 8)

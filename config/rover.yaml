@@ -86,7 +86,7 @@ vision:
   detect:
     enabled: true  # run the crack detector during the run
     model: models/crack-yolov8n-seg.onnx  # YOLOv8-seg ONNX model
-    confidence: 0.3  # minimum instance confidence (range [0.0, 1.0])
+    confidence: 0.3  # minimum instance confidence (calibrated by the model's <model>.decode.json when it has one) (range [0.0, 1.0])
     threads: 1  # onnxruntime intra-op threads of the on-board detector (range [1, 16])
     queue_size: 4  # strip stretches waiting for the detector before new ones are dropped (range [1, 100])
 

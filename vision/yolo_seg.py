@@ -5,6 +5,8 @@ The model is an Ultralytics-format export: input ``[1, 3, H, W]`` (RGB, 0..1), o
 coefficients) and output1 ``[1, 32, H/4, W/4]`` (mask prototypes). The input size is read
 from the model. Masks are sigmoid(coefficients @ prototypes) cropped to a *padded* box: a
 thin diagonal crack runs along the box diagonal and plain box cropping clips its ends.
+Scores are calibrated and the mask threshold set by the model's decode settings, when it
+has them (vision.detector_calibration).
 """
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ import cv2
 import numpy as np
 
 from rover.errors import ModelError, VisionError
+from vision.detector_calibration import load_decode_settings
 
 LETTERBOX_FILL = 114  # Ultralytics' padding grey; the model was trained with it
 
@@ -66,17 +69,23 @@ class YoloSegModel:
     """A loaded crack segmentation model. ``predict(image_bgr)`` -> list of Instance."""
 
     def __init__(self, path: str | Path, confidence: float = 0.3, iou: float = 0.5,
-                 mask_threshold: float = 0.5, box_pad_frac: float = 0.1, box_pad_px: int = 8,
-                 threads: int = 1, max_instances: int = 100):
+                 mask_threshold: float | None = None, box_pad_frac: float = 0.1, box_pad_px: int = 8,
+                 threads: int = 1, max_instances: int = 100, calibrated: bool = True):
+        """``confidence`` floors the calibrated score when the model has decode settings
+        (vision.detector_calibration), else the raw one; ``mask_threshold`` None = the model's
+        own (else 0.5); ``calibrated=False`` ignores the settings (to fit new ones)."""
         self.path = Path(path)
         self.confidence = confidence
         self.iou = iou
-        self.mask_threshold = mask_threshold
         self.box_pad_frac = box_pad_frac
         self.box_pad_px = box_pad_px
         self.max_instances = max_instances
         if not self.path.is_file():
             raise ModelError(f"detector model {self.path} does not exist")
+        self.decode = load_decode_settings(self.path) if calibrated else None
+        if mask_threshold is None:
+            mask_threshold = self.decode.mask_threshold if self.decode else 0.5
+        self.mask_threshold = mask_threshold
         try:
             import onnxruntime as ort
             so = ort.SessionOptions()
@@ -150,6 +159,8 @@ class YoloSegModel:
         scores_all = pred[:, 4:4 + self.num_classes]
         class_ids = scores_all.argmax(axis=1)
         scores = scores_all[np.arange(len(pred)), class_ids]
+        if self.decode is not None:
+            scores = self.decode.calibrate(scores)
         sel = scores >= self.confidence
         if not sel.any():
             return []

@@ -81,7 +81,7 @@ def _read_photos(photos_dir: Path, scale: float) -> list[_Photo]:
         if mask is None or mask.shape != img.shape[:2]:
             raise ConfigError(f"key 'sim.road.photos_dir': mask {mpath} unreadable or not the size of {f.name}")
         crack = mask > 127
-        clean = _remove_crack(img, crack)
+        clean = remove_crack(img, crack)
         # flatten the photo's illumination (vignetting, shade) and match its contrast,
         # measured on the crack-free pixels, so tiles from different photos sit together
         f_clean = clean.astype(np.float32)
@@ -102,7 +102,7 @@ def _read_photos(photos_dir: Path, scale: float) -> list[_Photo]:
     return out
 
 
-def _remove_crack(img: np.ndarray, crack: np.ndarray) -> np.ndarray:
+def remove_crack(img: np.ndarray, crack: np.ndarray) -> np.ndarray:
     """The photo with its crack inpainted, the hole given back asphalt grain from elsewhere."""
     # CFD masks are thinner than the visible dark trace: also take the dark pixels near them
     gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
