@@ -48,8 +48,13 @@ def _image_path(images_dir: Path, stem: str) -> Path:
     raise SystemExit(f"no image for stem {stem} in {images_dir}")
 
 
-def build_yolo_dataset(data_dir: Path, split: dict, work_dir: Path, opts: LabelOptions) -> Path:
-    """Write images/labels in the Ultralytics layout; returns the dataset yaml."""
+def build_yolo_dataset(data_dir: Path, split: dict, work_dir: Path, opts: LabelOptions,
+                       crack_free_copies: bool = False) -> Path:
+    """Write images/labels in the Ultralytics layout; returns the dataset yaml.
+
+    ``crack_free_copies`` adds, for every training photo, the same photo with its crack painted
+    out (drivers.sim.road.remove_crack) and an empty label: sound pavement, which every CFD
+    photo lacks and a rover mostly drives over."""
     root = work_dir / "dataset"
     if root.exists():
         shutil.rmtree(root)
@@ -65,6 +70,11 @@ def build_yolo_dataset(data_dir: Path, split: dict, work_dir: Path, opts: LabelO
             n_instances += len(lines)
             shutil.copy(img_path, root / "images" / part / img_path.name)
             (root / "labels" / part / f"{stem}.txt").write_text("\n".join(lines) + ("\n" if lines else ""))
+            if crack_free_copies and part == "train":
+                from drivers.sim.road import remove_crack
+                clean = remove_crack(cv2.imread(str(img_path), cv2.IMREAD_COLOR), mask > 0)
+                cv2.imwrite(str(root / "images" / part / f"{stem}_sound.png"), clean)
+                (root / "labels" / part / f"{stem}_sound.txt").write_text("")
     yaml_path = root / "data.yaml"
     yaml_path.write_text(f"path: {root.resolve()}\ntrain: images/train\nval: images/val\nnames:\n  0: crack\n")
     print(f"dataset: {len(split['train'])} train / {len(split['val'])} val images, {n_instances} instances")
@@ -86,7 +96,8 @@ def train(args: argparse.Namespace) -> dict:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     data_yaml = build_yolo_dataset(Path(args.data), split, work,
-                                   LabelOptions(dilate_px=args.dilate_px, max_length_px=args.max_length_px))
+                                   LabelOptions(dilate_px=args.dilate_px, max_length_px=args.max_length_px),
+                                   crack_free_copies=args.crack_free_copies)
     loss_opts = LossOptions(width_dice_alpha=args.width_dice, width_dice_weight=args.width_dice_weight,
                             orient_proto_weight=args.orient_proto, blur_p=args.blur_p,
                             presence_target=args.presence_target)
@@ -116,7 +127,8 @@ def train(args: argparse.Namespace) -> dict:
     record = {
         "model": str(out), "arch": args.arch, "imgsz": args.imgsz, "epochs": int(trainer.epochs), "hours_budget": args.hours,
         "batch": args.batch, "train_seconds": round(train_s, 1), "loss": loss_opts.__dict__,
-        "dilate_px": args.dilate_px, "hardware": f"{platform.processor() or platform.machine()}, "
+        "dilate_px": args.dilate_px, "crack_free_copies": args.crack_free_copies,
+        "presence_target": args.presence_target, "hardware": f"{platform.processor() or platform.machine()}, "
         f"{args.threads} torch threads, CPU only", "torch": torch.__version__,
         "bytes": out.stat().st_size,
     }
@@ -199,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--width-dice", type=float, default=0.0, help="alpha of the width-weighted Dice (0 = off)")
     ap.add_argument("--width-dice-weight", type=float, default=1.0)
     ap.add_argument("--orient-proto", type=float, default=0.0, help="weight of the orientation-filtered prototype loss")
+    ap.add_argument("--crack-free-copies", action="store_true",
+                    help="add every training photo once more with its crack painted out, as sound pavement")
     ap.add_argument("--presence-target", action="store_true",
                     help="class target 1 at assigned anchors instead of their box IoU (see tools/yolo_losses)")
     ap.add_argument("--blur-p", type=float, default=0.3, help="probability of blur/noise augmentation")
