@@ -2,8 +2,9 @@
 
     .venv/bin/python -m bench.bench_detect [--data ../shared/data/cfd] [--split models/split.json]
 
-1. rover-eval metrics of ``yolo`` and the ``classical`` baseline on the validation images of
-   models/split.json (never trained on), same run, same images.
+1. rover-eval metrics of ``yolo`` (``--model`` with its decode settings, calibrated floor 0.3,
+   tiling) and the ``classical`` baseline on the validation images of models/split.json (never
+   trained on), same run, same images; ``--diag-confidence`` adds rows at other floors.
 2. Per-image time at the model's input size with onnxruntime intra_op_num_threads=1: the bare
    session run and the full predict (letterbox, NMS, masks), against the classical baseline.
 3. False alarms on sound pavement: the same photographs with their cracks painted out
@@ -29,8 +30,9 @@ from rover.config import DetectConfig
 from tools import eval as rover_eval
 from vision.classical import classical_mask
 from vision.detect_worker import DetectWorker
+from vision.tiling import MIN_CONFIDENCE, TiledDetector
 from vision.types import StripStretch
-from vision.yolo_seg import LETTERBOX_FILL, YoloSegModel
+from vision.yolo_seg import LETTERBOX_FILL, YoloSegModel, instances_to_mask
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -92,14 +94,19 @@ def sustained_rate(model_path: Path, photos: list[np.ndarray], strip_width_px: i
             "dropped": counts["dropped"], "instances": counts["instances"]}
 
 
-def crack_free_alarms(photos: list[np.ndarray], masks: list[np.ndarray]) -> dict:
-    """False alarms of the shipped yolo and classical variants on the photos with cracks painted out."""
+def yolo_segmenter(model_path: Path, confidence: float):
+    """The yolo variant for any model file: its decode settings, floor ``confidence``, tiling."""
+    det = TiledDetector(YoloSegModel(model_path, confidence=confidence, threads=1), min_confidence=confidence)
+    return lambda im: instances_to_mask(det.detect(im), im.shape[:2])
+
+
+def crack_free_alarms(photos: list[np.ndarray], masks: list[np.ndarray], segmenters: dict) -> dict:
+    """False alarms on the photos with their cracks painted out (sound pavement)."""
     from drivers.sim.road import remove_crack
     clean = [remove_crack(img, m) for img, m in zip(photos, masks)]
     mpix = sum(img.shape[0] * img.shape[1] for img in clean) / 1e6
     out = {"images": len(clean)}
-    for name in ("yolo", "classical"):
-        seg = rover_eval.VARIANTS[name]()
+    for name, seg in segmenters.items():
         flagged = [int((seg(img) > 0).sum()) for img in clean]
         out[name] = {"images_with_alarm": sum(f > 0 for f in flagged),
                      "alarm_px_per_mp": round(sum(flagged) / mpix, 1)}
@@ -112,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--split", type=Path, default=ROOT / "models" / "split.json")
     ap.add_argument("--model", type=Path, default=ROOT / "models" / "crack-yolov8n-seg.onnx")
     ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--diag-confidence", type=float, nargs="*", default=[0.1, 0.05],
+    ap.add_argument("--diag-confidence", type=float, nargs="*", default=[],
                     help="also score yolo at these confidence floors (diagnostic)")
     ap.add_argument("--strip-width-px", type=int, default=800, help="0.8 m at 1 mm/px (stitch half_width_m 0.4)")
     ap.add_argument("--distance-m", type=float, default=6.2)
@@ -123,23 +130,21 @@ def main(argv: list[str] | None = None) -> int:
     out: dict = {"val_images": len(split["val"])}
     with tempfile.TemporaryDirectory() as tmp:
         images_dir, masks_dir = split_dirs(args.data, split, Path(tmp))
-        for name in ("yolo", "classical"):
-            r = rover_eval.evaluate(images_dir, masks_dir, rover_eval.VARIANTS[name]())
+        segmenters = {"yolo": yolo_segmenter(args.model, MIN_CONFIDENCE), "classical": classical_mask}
+        for name, seg in segmenters.items():
+            r = rover_eval.evaluate(images_dir, masks_dir, seg)
             out[name] = {k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()}
             print(f"{name:9s} exact F1 {r['f1']:.3f} IoU {r['iou']:.3f} | 2-px F1 {r['f1_tol2']:.3f} "
                   f"IoU {r['iou_tol2']:.3f} | {r['images'] / r['seconds']:.1f} img/s")
         for conf in args.diag_confidence:
             # diagnostic only: the on-board floor is DetectConfig.confidence (0.3)
-            from vision.tiling import TiledDetector
-            from vision.yolo_seg import instances_to_mask
-            det = TiledDetector(YoloSegModel(args.model, confidence=conf, threads=1), min_confidence=conf)
-            r = rover_eval.evaluate(images_dir, masks_dir, lambda im: instances_to_mask(det.detect(im), im.shape[:2]))
+            r = rover_eval.evaluate(images_dir, masks_dir, yolo_segmenter(args.model, conf))
             out[f"yolo@{conf:g}"] = {k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()}
             print(f"yolo@{conf:<4g} exact F1 {r['f1']:.3f} IoU {r['iou']:.3f} | 2-px F1 {r['f1_tol2']:.3f} "
                   f"IoU {r['iou_tol2']:.3f} (diagnostic confidence floor)")
         photos = [cv2.imread(str(p)) for p in sorted(images_dir.iterdir())]
         masks = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) > 127 for p in sorted(masks_dir.iterdir())]
-        out["crack_free"] = crack_free_alarms(photos, masks)
+        out["crack_free"] = crack_free_alarms(photos, masks, segmenters)
         print(f"crack-free pavement: {json.dumps(out['crack_free'])}")
     model = YoloSegModel(args.model, threads=1)
     blank = np.full((model.input_h, model.input_w, 3), LETTERBOX_FILL, np.uint8)
