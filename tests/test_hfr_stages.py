@@ -152,3 +152,19 @@ def test_config_validated_and_calibrated_file_loads(tmp_path):
         load(HfrConfig, p)
     cfg = load_hfr_config()
     assert cfg.morphology.k2 > cfg.morphology.k1
+
+
+def test_growth_along_the_crack_extends_ends_without_fattening():
+    from vision.hfr.membership import Membership
+    h, w = 40, 80
+    seed = np.zeros((h, w), bool)
+    seed[20, 20:50] = True                              # a 1 px horizontal crack
+    ones = np.ones((h, w), np.float32)
+    mem = Membership(ones, ones, ones, ones, theta=np.zeros((h, w), np.float32))  # everything allowed, all horizontal
+    roi = np.ones((h, w), bool)
+    p = morphology.MorphologyParams(k1=0.1, k2=0.5, grow_steps=3, growth="along")
+    along = morphology.dilate_phase(seed, mem, roi, p)
+    assert along[20, 17:53].all() and along.sum() == 36          # 3 px longer at each end, still 1 px wide
+    p.growth = "ring"
+    ring = morphology.dilate_phase(seed, mem, roi, p)
+    assert ring[17:24, 17:53].all() and ring.sum() == 7 * 36     # the ring fattens it to 7 px

@@ -2,7 +2,9 @@
 
 The seed detector is replaced by a coarse one built from the labels (fat, with a piece
 missing), so these tests do not depend on the trained model; the trained-model figures
-are in bench/RESULTS.md.
+are in bench/RESULTS.md. The shipped vision/hfr/calibrated.yaml is calibrated for the
+trained model's thin seeds; for these fat ones the thresholds are those tools/calibrate_hfr
+finds with ``--seeds coarse-truth`` on the training split (k1 0.5, k2 0.75).
 """
 from pathlib import Path
 
@@ -12,6 +14,7 @@ import pytest
 
 from tools.calibrate_hfr import coarse_truth_seed
 from vision import metrics as M
+from vision.hfr.refine import load_hfr_config
 from vision.refine_variants import VARIANT_PLAN, make_variant
 
 DATA = Path(__file__).parent / "data" / "cfd"
@@ -34,9 +37,11 @@ def scored():
     rng = np.random.default_rng(3)
     seeds = {id(img): coarse_truth_seed(img, truth, rng).astype(np.uint8) * 255 for img, truth in pairs}
     base = lambda img: seeds[id(img)]
+    cfg = load_hfr_config()
+    cfg.morphology.k1, cfg.morphology.k2 = 0.5, 0.75
     res = {}
     for name in ("yolo", "yolo+dilation", "yolo+erosion", "yolo+hfr"):
-        fn = base if name == "yolo" else make_variant(name, base=base)
+        fn = base if name == "yolo" else make_variant(name, cfg=cfg, base=base)
         exact, tol = M.PixelCounts(), M.PixelCounts()
         for img, truth in pairs:
             pred = fn(img)

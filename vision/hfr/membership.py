@@ -88,6 +88,7 @@ class Membership:
     psi: np.ndarray           # Psi, intensity range membership
     lambda1: np.ndarray       # weight for the dilation phase
     lambda2: np.ndarray       # weight for the erosion phase
+    theta: np.ndarray | None = None   # crack direction (radians), for growth along the crack
 
     def p(self, weight: np.ndarray) -> np.ndarray:
         """p_b for a per-pixel weight (lambda1 or lambda2)."""
@@ -113,4 +114,4 @@ def membership(phi: np.ndarray, stats: LocalStats, geo: Geometry,
     lambda2 = np.clip(cv / params.cv_ref, 0.0, 1.0)
     lam = np.where(roi, lam, 0).astype(np.float32)
     psi = np.where(roi, psi, 0).astype(np.float32)
-    return Membership(lam, psi, geo.coherence, lambda2.astype(np.float32))
+    return Membership(lam, psi, geo.coherence, lambda2.astype(np.float32), geo.theta)
