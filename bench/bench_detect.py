@@ -138,7 +138,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"IoU {r['iou_tol2']:.3f} | {r['images'] / r['seconds']:.1f} img/s")
         for conf in args.diag_confidence:
             # diagnostic only: the on-board floor is DetectConfig.confidence (0.3)
-            r = rover_eval.evaluate(images_dir, masks_dir, yolo_segmenter(args.model, conf))
+            segmenters[f"yolo@{conf:g}"] = yolo_segmenter(args.model, conf)
+            r = rover_eval.evaluate(images_dir, masks_dir, segmenters[f"yolo@{conf:g}"])
             out[f"yolo@{conf:g}"] = {k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()}
             print(f"yolo@{conf:<4g} exact F1 {r['f1']:.3f} IoU {r['iou']:.3f} | 2-px F1 {r['f1_tol2']:.3f} "
                   f"IoU {r['iou_tol2']:.3f} (diagnostic confidence floor)")

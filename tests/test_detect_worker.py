@@ -18,8 +18,8 @@ ROOT = Path(__file__).resolve().parent.parent
 DATA = Path(__file__).parent / "data" / "cfd"
 MODEL = ROOT / "models" / "crack-yolov8n-seg.onnx"
 MM_PER_PX = 1.0
-# the shipped model is undertrained (models/README.md): its scores stay below the default 0.3
-CFG = dict(model=MODEL, confidence=0.05)
+# the shipped model with its decode settings, at the on-board default (calibrated) floor of 0.3
+CFG = dict(model=MODEL)
 
 
 def pixel_to_run(uv: np.ndarray) -> np.ndarray:
@@ -67,7 +67,7 @@ def test_detections_are_written_with_strip_geometry(tmp_path):
         ys, xs = np.nonzero(mask)
         assert d["chainage_m"] == pytest.approx((xs.mean() + x0) / 1000, abs=1e-3)
         assert d["lateral_m"] == pytest.approx((160 - ys.mean() - y0) / 1000, abs=1e-3)
-        assert 0 < d["length_m"] <= 1.5 * np.hypot(x1 - x0, y1 - y0) / 1000 + 1e-3 and 0.05 <= d["confidence"] <= 1
+        assert 0 < d["length_m"] <= 1.5 * np.hypot(x1 - x0, y1 - y0) / 1000 + 1e-3 and 0.3 <= d["confidence"] <= 1
     # the operator is told once per crack, with an event
     ids = {d["crack_id"] for d in lines}
     assert len(rec.messages) == len(ids)

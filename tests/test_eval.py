@@ -96,3 +96,15 @@ def test_yolo_variant_runs_the_shipped_model(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(out) == KEYS and out["images"] == 6 and out["seconds"] > 0
     assert len(list(tmp_path.glob("*.png"))) == 6
+
+
+def test_shipped_model_beats_the_classical_baseline_on_held_back_photos(capsys):
+    # tests/data/cfd holds six photographs of the held-back split (models/split.json 'val'):
+    # the shipped model never saw them; the bar is the issue's, on both measures
+    scores = {}
+    for variant in ("yolo", "classical"):
+        assert rover_eval.main(["--images", str(DATA / "images"), "--masks", str(DATA / "masks"),
+                                "--variant", variant, "--json"]) == 0
+        scores[variant] = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert scores["yolo"]["f1"] > scores["classical"]["f1"] + 0.05
+    assert scores["yolo"]["f1_tol2"] > max(0.607, scores["classical"]["f1_tol2"] + 0.05)

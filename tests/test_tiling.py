@@ -56,8 +56,8 @@ def test_low_confidence_instances_are_dropped_and_separate_cracks_stay_separate(
 
 @pytest.fixture(scope="module")
 def model():
-    # undertrained shipped model (models/README.md): scores below 0.3, so a lower floor here
-    with YoloSegModel(ROOT / "models" / "crack-yolov8n-seg.onnx", confidence=0.05) as m:
+    # the shipped model with its decode settings, at the on-board floor of 0.3
+    with YoloSegModel(ROOT / "models" / "crack-yolov8n-seg.onnx", confidence=0.3) as m:
         yield m
 
 
@@ -66,7 +66,7 @@ def test_large_input_is_tiled_at_model_size(model):
     a = cv2.imread(str(DATA / "images" / "013.jpg"))
     b = cv2.imread(str(DATA / "images" / "043.jpg"))
     wide = np.hstack([a, b, a])
-    det = TiledDetector(model, min_confidence=0.05)
+    det = TiledDetector(model, min_confidence=0.3)
     seen = det.detect_seen(wide)
     assert {s.window for s in seen} <= {(x, 0, x + 480, 320) for x in tile_origins(1440, 480, 120)}
     merged = det.detect(wide)
@@ -83,5 +83,5 @@ def test_invalid_regions_are_skipped(model):
     wide = np.hstack([a, a, a])
     valid = np.zeros(wide.shape[:2], bool)
     valid[:, :480] = True
-    seen = TiledDetector(model, min_confidence=0.05).detect_seen(wide, valid)
+    seen = TiledDetector(model, min_confidence=0.3).detect_seen(wide, valid)
     assert all(s.window[0] < 480 for s in seen)

@@ -11,9 +11,8 @@ from vision.yolo_seg import Instance, YoloSegModel, instances_to_mask, nms
 ROOT = Path(__file__).resolve().parent.parent
 MODEL = ROOT / "models" / "crack-yolov8n-seg.onnx"
 DATA = Path(__file__).parent / "data" / "cfd"
-# The shipped model is undertrained (CPU-only, see models/README.md): its instance scores stay
-# below the on-board 0.3, so the inference mechanics are exercised at a lower confidence.
-LOW_CONF = 0.05
+# the on-board floor, on the shipped model's calibrated scores (models/crack-yolov8n-seg.decode.json)
+LOW_CONF = 0.3
 
 
 @pytest.fixture(scope="module")

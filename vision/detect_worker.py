@@ -99,7 +99,7 @@ class DetectWorker:
         self._out = open(self.bundle_dir / DETECTIONS_FILE, "a", encoding="utf-8")
         self._recent: list[tuple[int, Instance]] = []   # (crack_id, instance in strip pixels)
         self._next_crack_id = 1
-        self.counts = {"stretches": 0, "dropped": 0, "instances": 0, "cracks": 0, "busy_s": 0.0}
+        self.counts = {"stretches": 0, "dropped": 0, "instances": 0, "cracks": 0, "specks": 0, "busy_s": 0.0}
         self.error: BaseException | None = None
         self._error_raised = False
         self._closed = False
@@ -157,6 +157,10 @@ class DetectWorker:
                 continue
             strip_inst = Instance((x0 + stretch.u0, y0 + stretch.v0, x1 + stretch.u0, y1 + stretch.v0),
                                   mask, inst.confidence, inst.class_id)
+            if crack_length_px(mask) * stretch.mm_per_px < self.cfg.min_length_mm:
+                with self._lock:
+                    self.counts["specks"] += 1
+                continue
             crack_id, is_new = self._crack_id(strip_inst)
             rec = self._record(stretch, strip_inst, crack_id)
             self._out.write(json.dumps(rec, separators=(",", ":")) + "\n")
