@@ -86,30 +86,32 @@ def seed_function(kind: str):
 
 
 def calibrate(data: Path, stems: list[str], seeds: str, base: HfrConfig,
-              k1_grid: list[float], k2_grid: list[float], log=print) -> tuple[HfrConfig, dict]:
+              k1_grid: list[float], k2_grid: list[float], log=print,
+              entropy_grid: list[float] | None = None) -> tuple[HfrConfig, dict]:
     make_seed = seed_function(seeds)
     prepared = []
     for stem in stems:
         img, truth = read_pair(data, stem)
         prepared.append((analyse(img, make_seed(img, truth), base), truth))
     results = []
-    for k1 in k1_grid:
-        for k2 in k2_grid:
-            if k2 <= k1:
-                continue
-            cfg = dataclasses.replace(base, morphology=dataclasses.replace(base.morphology, k1=k1, k2=k2))
-            exact, tol = M.PixelCounts(), M.PixelCounts()
-            for a, truth in prepared:
-                pred = condition(a, cfg).mask if a is not None else np.zeros_like(truth)
-                exact += M.pixel_counts(pred, truth)
-                tol += M.pixel_counts(pred, truth, 2)
-            score = (exact.f1 + tol.f1) / 2
-            results.append((score, k1, k2, exact.f1, exact.iou, tol.f1))
-            log(f"k1 {k1:.2f} k2 {k2:.2f}: F1 {exact.f1:.3f} IoU {exact.iou:.3f} F1@2px {tol.f1:.3f}")
+    grid = [(k1, k2, e) for e in (entropy_grid or [base.morphology.max_entropy_bits])
+            for k1 in k1_grid for k2 in k2_grid if k2 > k1]
+    for k1, k2, ent in grid:
+        cfg = dataclasses.replace(base, morphology=dataclasses.replace(base.morphology, k1=k1, k2=k2,
+                                                                       max_entropy_bits=ent))
+        exact, tol = M.PixelCounts(), M.PixelCounts()
+        for a, truth in prepared:
+            pred = condition(a, cfg).mask if a is not None else np.zeros_like(truth)
+            exact += M.pixel_counts(pred, truth)
+            tol += M.pixel_counts(pred, truth, 2)
+        score = (exact.f1 + tol.f1) / 2
+        results.append((score, k1, k2, ent, exact.f1, exact.iou, tol.f1))
+        log(f"k1 {k1:.2f} k2 {k2:.2f} entropy {ent:g} bits: F1 {exact.f1:.3f} IoU {exact.iou:.3f} F1@2px {tol.f1:.3f}")
     if not results:
         raise ConfigError("empty (k1, k2) grid: every k2 must exceed some k1")
-    score, k1, k2, f1, iou, f1t = max(results)
-    best = dataclasses.replace(base, morphology=dataclasses.replace(base.morphology, k1=k1, k2=k2))
+    score, k1, k2, ent, f1, iou, f1t = max(results)
+    best = dataclasses.replace(base, morphology=dataclasses.replace(base.morphology, k1=k1, k2=k2,
+                                                                    max_entropy_bits=ent))
     return best, {"objective": round(score, 4), "f1": round(f1, 4), "iou": round(iou, 4), "f1_tol2": round(f1t, 4)}
 
 
@@ -134,6 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", default="yolo", choices=("yolo", "classical", "coarse-truth"))
     ap.add_argument("--k1", default="0.2,0.3,0.4,0.5,0.6")
     ap.add_argument("--k2", default="0.45,0.55,0.65,0.75,0.85")
+    ap.add_argument("--max-entropy", default=None,
+                    help="grid of the entropy feedback's max_entropy_bits (default: the base file's value)")
     ap.add_argument("--base", type=Path, default=None, help="other parameters (default: the shipped file)")
     ap.add_argument("--out", type=Path, default=CALIBRATED)
     a = ap.parse_args(argv)
@@ -141,16 +145,19 @@ def main(argv: list[str] | None = None) -> int:
         stems = training_stems(a.split)
         base = load_hfr_config(a.base)
         t0 = time.perf_counter()
-        best, scores = calibrate(a.data, stems, a.seeds, base, _floats(a.k1), _floats(a.k2))
+        best, scores = calibrate(a.data, stems, a.seeds, base, _floats(a.k1), _floats(a.k2),
+                                 entropy_grid=_floats(a.max_entropy) if a.max_entropy else None)
         info = {"date": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"), "data": str(a.data),
                 "split": str(a.split), "training_images": len(stems), "seeds": a.seeds,
-                "grid_k1": a.k1, "grid_k2": a.k2, "objective": "mean of exact F1 and 2-px F1, pooled",
+                "grid_k1": a.k1, "grid_k2": a.k2,
+                "grid_max_entropy_bits": a.max_entropy or base.morphology.max_entropy_bits, "objective": "mean of exact F1 and 2-px F1, pooled",
                 **{f"train_{k}": v for k, v in scores.items()}, "seconds": round(time.perf_counter() - t0, 1)}
         write_calibrated(a.out, best, info)
     except (RoverError, KeyError) as e:
         print(f"calibrate_hfr: error: {e}", file=sys.stderr)
         return 1
-    print(f"calibrate_hfr: k1 {best.morphology.k1} k2 {best.morphology.k2} {scores} -> {a.out}")
+    print(f"calibrate_hfr: k1 {best.morphology.k1} k2 {best.morphology.k2} max_entropy_bits "
+          f"{best.morphology.max_entropy_bits} {scores} -> {a.out}")
     return 0
 
 
