@@ -104,7 +104,7 @@ def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg, yolo_confidenc
     return {"variants": rows, "speed": speed}
 
 
-def sim_run(distance_m: float, variant: str) -> dict:
+def sim_run(distance_m: float, variant: str, seed_confidence: float | None = None) -> dict:
     """Render a drive, stitch it, run rover-hfr, measure the simulator's crack mask the same way."""
     from drivers.sim.offline import render_bundle
     from drivers.sim.truth import load_truth
@@ -123,7 +123,12 @@ def sim_run(distance_m: float, variant: str) -> dict:
         t0 = time.perf_counter()
         stitch_bundle(b, progress=False)
         out["stitch_s"] = round(time.perf_counter() - t0, 1)
-        res = run_hfr(b, HfrOptions(variant=variant, progress=False), say=lambda m: print(m, file=sys.stderr))
+        from vision.hfr.refine import load_hfr_config
+        hcfg = load_hfr_config()
+        if seed_confidence is not None:
+            hcfg.seeds.min_confidence = seed_confidence
+        out["seed_confidence"] = hcfg.seeds.min_confidence
+        res = run_hfr(b, HfrOptions(variant=variant, progress=False), hcfg, say=lambda m: print(m, file=sys.stderr))
         out["hfr_s"] = round(res.seconds, 1)
         out["notes"] = res.notes
         met = json.loads((b / "hfr" / "metrics.json").read_text())
@@ -226,6 +231,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", default="yolo", choices=("yolo", "coarse-truth"))
     ap.add_argument("--sim", type=float, default=0.0, help="also a simulated drive of this many metres")
     ap.add_argument("--sim-variant", default="yolo+hfr", help="rover-hfr variant on the simulated run")
+    ap.add_argument("--sim-seed-confidence", type=float, default=None,
+                    help="seed floor (calibrated confidence) on the simulated run (default: the shipped 0.3)")
     ap.add_argument("--memory", default="", help="comma-separated strip lengths (m) for the peak-RSS runs")
     ap.add_argument("--no-photos", action="store_true", help="skip the photograph accuracy part")
     ap.add_argument("--yolo-confidence", type=float, default=None,
@@ -249,7 +256,7 @@ def main(argv=None) -> int:
         for row in res["memory"]:
             print("memory:", row)
     if a.sim > 0:
-        res["sim"] = sim_run(a.sim, a.sim_variant)
+        res["sim"] = sim_run(a.sim, a.sim_variant, a.sim_seed_confidence)
         print("sim:", res["sim"])
     print(json.dumps(res))
     return 0
