@@ -55,3 +55,16 @@ def test_presence_target_sets_assigned_scores_to_one():
     _, _, scores, fg, _ = L._PresenceAssigner(assigner)()
     assert scores.flatten().tolist() == [0.0, 1.0, 1.0]
     assert fg.flatten().tolist() == [False, True, True]
+
+
+def test_camera_colour_augmentation_changes_colours_not_geometry():
+    import numpy as np
+    img = np.full((64, 96, 3), 128, np.uint8)
+    img[30:34, :] = 40                                        # a dark crack across
+    out = L.RandomCameraColour(p=1.0, seed=4)({"img": img.copy()})["img"]
+    assert out.shape == img.shape and out.dtype == np.uint8
+    assert not np.array_equal(out, img)
+    centre, corner = out[16, 48].astype(int), out[0, 0].astype(int)
+    assert (corner <= centre).all()                            # vignetting darkens the corners
+    assert (out[31, :, :].mean() < out[16, :, :].mean())       # the crack stays darker than the road
+    assert L.RandomCameraColour(p=0.0)({"img": img})["img"] is img

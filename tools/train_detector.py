@@ -100,7 +100,7 @@ def train(args: argparse.Namespace) -> dict:
                                    crack_free_copies=args.crack_free_copies)
     loss_opts = LossOptions(width_dice_alpha=args.width_dice, width_dice_weight=args.width_dice_weight,
                             orient_proto_weight=args.orient_proto, blur_p=args.blur_p,
-                            presence_target=args.presence_target)
+                            presence_target=args.presence_target, colour_p=args.colour_p)
     CrackSegTrainer.loss_options = loss_opts
     overrides = dict(
         model=args.arch, data=str(data_yaml), task="segment", epochs=args.epochs, imgsz=args.imgsz,
@@ -215,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="add every training photo once more with its crack painted out, as sound pavement")
     ap.add_argument("--presence-target", action="store_true",
                     help="class target 1 at assigned anchors instead of their box IoU (see tools/yolo_losses)")
+    ap.add_argument("--colour-p", type=float, default=0.0,
+                    help="probability of the camera colour augmentation (white balance, gamma, vignetting)")
     ap.add_argument("--blur-p", type=float, default=0.3, help="probability of blur/noise augmentation")
     ap.add_argument("--work", default="work-tmp/train")
     ap.add_argument("--name", default="crack")

@@ -16,6 +16,7 @@ Imported only by tools.train_detector (needs the ``train`` extra: torch, Ultraly
   crack is split into instances is arbitrary), so its IoU stays low and so did the scores (< 0.1
   after 104 epochs on CFD), below the method's 0.3 aggregation floor. With this option the class
   target of every assigned anchor is 1: the score says "a crack is here", not "the box is tight".
+* Camera colour augmentation (white balance, gamma, vignetting) for cameras other than CFD's.
 * Blur/noise augmentation added to Ultralytics' pipeline (motion blur of a moving rover, defocus,
   sensor noise); it survives ``close_mosaic``, which rebuilds the transforms.
 """
@@ -42,6 +43,7 @@ class LossOptions:
     orient_kernels: int = 8
     blur_p: float = 0.3
     presence_target: bool = False      # class target 1 at assigned anchors instead of their IoU
+    colour_p: float = 0.0              # probability of the camera colour augmentation
 
 
 def centreline_distance(mask: np.ndarray) -> np.ndarray:
@@ -197,6 +199,27 @@ class RandomBlurNoise:
         return labels
 
 
+class RandomCameraColour:
+    """Ultralytics transform: with probability p, what another camera does to the colours: white
+    balance (per-channel gains 0.8-1.2), gamma 0.8-1.25 and lens vignetting (up to 40 % fall-off)."""
+
+    def __init__(self, p: float, seed: int = 0):
+        self.p = p
+        self.rng = np.random.default_rng(seed + 1)
+
+    def __call__(self, labels: dict) -> dict:
+        if self.rng.random() >= self.p:
+            return labels
+        img = labels["img"].astype(np.float32) / 255.0
+        h, w = img.shape[:2]
+        img = img ** self.rng.uniform(0.8, 1.25) * self.rng.uniform(0.8, 1.2, 3)
+        yy, xx = np.mgrid[0:h, 0:w]
+        r2 = ((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2
+        img *= (1.0 - self.rng.uniform(0.0, 0.4) * r2 / 2.0)[..., None]
+        labels["img"] = np.clip(img * 255.0, 0, 255).astype(np.uint8)
+        return labels
+
+
 class CrackSegTrainer(SegmentationTrainer):
     """SegmentationTrainer with the crack loss options and the blur/noise augmentation."""
 
@@ -211,14 +234,19 @@ class CrackSegTrainer(SegmentationTrainer):
 
     def build_dataset(self, img_path, mode="train", batch=None):
         dataset = super().build_dataset(img_path, mode, batch)
+        extra = []
         if mode == "train" and self.loss_options.blur_p > 0:
+            extra.append(RandomBlurNoise(self.loss_options.blur_p, seed=int(self.args.seed)))
+        if mode == "train" and self.loss_options.colour_p > 0:
+            extra.append(RandomCameraColour(self.loss_options.colour_p, seed=int(self.args.seed)))
+        if extra:
             build = dataset.build_transforms
-            blur = RandomBlurNoise(self.loss_options.blur_p, seed=int(self.args.seed))
 
-            def add_blur(transforms):
-                transforms.insert(len(transforms.transforms) - 1, blur)  # before Format (to tensors)
+            def add_extra(transforms):
+                for t in extra:                      # before Format (to tensors)
+                    transforms.insert(len(transforms.transforms) - 1, t)
                 return transforms
 
-            dataset.build_transforms = lambda hyp: add_blur(build(hyp))
-            add_blur(dataset.transforms)
+            dataset.build_transforms = lambda hyp: add_extra(build(hyp))
+            add_extra(dataset.transforms)
         return dataset
