@@ -9,6 +9,7 @@ All timestamps are ``time.monotonic_ns()`` (``t_ns``), the clock the Pi camera's
 from __future__ import annotations
 
 import abc
+import queue
 from dataclasses import dataclass, field
 from typing import Callable, Literal, Optional
 
@@ -108,6 +109,16 @@ class OperatorEvent:
     source: str                                   # "button", "console"
     t_ns: int
     reply: Optional[Callable[[str], None]] = field(default=None, repr=False)  # answer the operator
+
+
+def drain(q: "queue.Queue") -> list:
+    """Everything waiting in ``q`` now, without blocking (what a driver thread queued)."""
+    out = []
+    while True:
+        try:
+            out.append(q.get_nowait())
+        except queue.Empty:
+            return out
 
 
 class OperatorInput(Resource):

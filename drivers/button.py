@@ -14,7 +14,7 @@ import queue
 import threading
 import time
 
-from drivers.base import OperatorEvent, OperatorInput
+from drivers.base import OperatorEvent, OperatorInput, drain
 from rover.config import ButtonConfig
 from rover.errors import HardwareError
 
@@ -86,12 +86,7 @@ class ButtonInput(OperatorInput):
             log.warning("button: event queue full, %s dropped", action)
 
     def poll(self) -> list[OperatorEvent]:
-        out = []
-        while True:
-            try:
-                out.append(self._events.get_nowait())
-            except queue.Empty:
-                return out
+        return drain(self._events)
 
     def close(self) -> None:
         self._button.close()

@@ -21,7 +21,7 @@ import time
 import unicodedata
 from collections import deque
 
-from drivers.base import OperatorEvent, OperatorInput
+from drivers.base import OperatorEvent, OperatorInput, drain
 from drivers.sim.pty import PtyPair
 from rover.errors import HardwareError, SerialLinkError
 
@@ -70,12 +70,7 @@ class ConsoleInput(OperatorInput):
 
     def poll(self) -> list[OperatorEvent]:
         """Events since the last call; raises SerialLinkError once the port itself has failed."""
-        out = []
-        while True:
-            try:
-                out.append(self._events.get_nowait())
-            except queue.Empty:
-                break
+        out = drain(self._events)
         if not out and self._error is not None:
             raise SerialLinkError(f"console on {self.port} failed: {self._error}") from self._error
         return out
