@@ -124,6 +124,10 @@ def train(args: argparse.Namespace) -> dict:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     shutil.copy(onnx_path, out)
+    stale = out.with_name(out.stem + ".decode.json")
+    if stale.exists():   # made for the previous file: YoloSegModel would refuse the pair
+        stale.unlink()
+    print(f"{out}: now fit its decode settings: python -m tools.calibrate_detector --model {out}")
     record = {
         "model": str(out), "arch": args.arch, "imgsz": args.imgsz, "epochs": int(trainer.epochs), "hours_budget": args.hours,
         "batch": args.batch, "train_seconds": round(train_s, 1), "loss": loss_opts.__dict__,
