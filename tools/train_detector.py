@@ -158,7 +158,10 @@ def write_model_card(path: Path, record: dict, split: dict, bench: dict | None, 
         f"(Ultralytics time budget {record.get('hours_budget', 0)} h), batch {record['batch']}, AdamW, "
         "cosine LR; augmentation: mosaic, flips both ways, rotation +-180 deg, scale 0.5, translate, "
         "HSV brightness/saturation, motion/defocus blur and sensor noise (p=0.3). "
-        f"Loss options: {json.dumps(record['loss'])}.",
+        f"Loss options: {json.dumps(record['loss'])}; crack-free copies of the training photos: "
+        f"{record.get('crack_free_copies', False)}.",
+        "Decode settings (score calibration, mask threshold): fitted afterwards on the training split by "
+        "`python -m tools.calibrate_detector`, written beside the model as `<model>.decode.json`.",
         f"Training time {record['train_seconds'] / 60:.1f} min on {record['hardware']} "
         f"(torch {record['torch']}; 2 cores shared with the team's jobs, niced).", "",
     ]
