@@ -69,3 +69,23 @@ def test_model_applies_its_settings_and_refuses_another_models(model_copy):
     settings_path(model_copy).write_text(json.dumps(other | {"mask_threshold": 1.5}))
     with pytest.raises(ModelError, match="mask_threshold"):
         load_decode_settings(model_copy)
+
+
+def test_calibrate_detector_tool_fits_and_writes_settings(model_copy, tmp_path, capsys):
+    from tools import calibrate_detector
+    data = Path(__file__).parent / "data" / "cfd"
+    split = tmp_path / "split.json"
+    split.write_text(json.dumps({"train": ["013", "025", "043"], "val": ["063"]}))
+    rc = calibrate_detector.main(["--model", str(model_copy), "--data", str(data), "--split", str(split),
+                                  "--mask-thresholds", "0.5,0.97"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    s = load_decode_settings(model_copy)
+    assert s.mask_threshold == out["mask_threshold"] in (0.5, 0.97) and s.platt_a > 0
+    assert s.fitted_on["training_images"] == 3 and s.fitted_on["crack_free_images"] == 3
+    assert 0 < s.fitted_on["crack_instances"] < s.fitted_on["instances"]
+    # a split without the photos it names is a clear error, and nothing is written
+    settings_path(model_copy).unlink()
+    split.write_text(json.dumps({"train": ["999"], "val": []}))
+    assert calibrate_detector.main(["--model", str(model_copy), "--data", str(data), "--split", str(split)]) == 1
+    assert "999" in capsys.readouterr().err and not settings_path(model_copy).exists()
