@@ -30,9 +30,9 @@ from rover.config import DetectConfig
 from tools import eval as rover_eval
 from vision.classical import classical_mask
 from vision.detect_worker import DetectWorker
-from vision.tiling import MIN_CONFIDENCE, TiledDetector
+from vision.tiling import MIN_CONFIDENCE
 from vision.types import StripStretch
-from vision.yolo_seg import LETTERBOX_FILL, YoloSegModel, instances_to_mask
+from vision.yolo_seg import LETTERBOX_FILL, YoloSegModel
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -94,12 +94,6 @@ def sustained_rate(model_path: Path, photos: list[np.ndarray], strip_width_px: i
             "dropped": counts["dropped"], "instances": counts["instances"]}
 
 
-def yolo_segmenter(model_path: Path, confidence: float):
-    """The yolo variant for any model file: its decode settings, floor ``confidence``, tiling."""
-    det = TiledDetector(YoloSegModel(model_path, confidence=confidence, threads=1), min_confidence=confidence)
-    return lambda im: instances_to_mask(det.detect(im), im.shape[:2])
-
-
 def crack_free_alarms(photos: list[np.ndarray], masks: list[np.ndarray], segmenters: dict) -> dict:
     """False alarms on the photos with their cracks painted out (sound pavement)."""
     from drivers.sim.road import remove_crack
@@ -130,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     out: dict = {"val_images": len(split["val"])}
     with tempfile.TemporaryDirectory() as tmp:
         images_dir, masks_dir = split_dirs(args.data, split, Path(tmp))
-        segmenters = {"yolo": yolo_segmenter(args.model, MIN_CONFIDENCE), "classical": classical_mask}
+        segmenters = {"yolo": rover_eval.yolo_segmenter(args.model, MIN_CONFIDENCE), "classical": classical_mask}
         for name, seg in segmenters.items():
             r = rover_eval.evaluate(images_dir, masks_dir, seg)
             out[name] = {k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()}
@@ -138,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"IoU {r['iou_tol2']:.3f} | {r['images'] / r['seconds']:.1f} img/s")
         for conf in args.diag_confidence:
             # diagnostic only: the on-board floor is DetectConfig.confidence (0.3)
-            segmenters[f"yolo@{conf:g}"] = yolo_segmenter(args.model, conf)
+            segmenters[f"yolo@{conf:g}"] = rover_eval.yolo_segmenter(args.model, conf)
             r = rover_eval.evaluate(images_dir, masks_dir, segmenters[f"yolo@{conf:g}"])
             out[f"yolo@{conf:g}"] = {k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()}
             print(f"yolo@{conf:<4g} exact F1 {r['f1']:.3f} IoU {r['iou']:.3f} | 2-px F1 {r['f1_tol2']:.3f} "

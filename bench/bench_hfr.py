@@ -33,13 +33,10 @@ def val_stems(split: Path) -> list[str]:
 
 
 def yolo_seed_function(confidence: float):
-    """The shipped model through TiledDetector at another minimum confidence (an under-trained
-    model scores below the method's 0.3)."""
-    from tools.eval import DEFAULT_MODEL
-    from vision.tiling import TiledDetector
-    from vision.yolo_seg import YoloSegModel, instances_to_mask
-    det = TiledDetector(YoloSegModel(DEFAULT_MODEL, confidence=confidence, threads=1), min_confidence=confidence)
-    return lambda img, truth: instances_to_mask(det.detect(img), img.shape[:2]) > 0
+    """Seeds from the shipped model at another (calibrated) confidence floor than the method's 0.3."""
+    from tools.eval import yolo_segmenter
+    seg = yolo_segmenter(confidence=confidence)
+    return lambda img, truth: seg(img) > 0
 
 
 def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg, yolo_confidence: float | None = None) -> dict:

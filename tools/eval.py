@@ -30,11 +30,16 @@ TOLERANCE_PX = 2.0
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "crack-yolov8n-seg.onnx"
 
 
-def _yolo_factory() -> Segmenter:
+def yolo_segmenter(model_path: Path = DEFAULT_MODEL, confidence: float = 0.3) -> Segmenter:
+    """A model file as a segmenter: its decode settings, the floor ``confidence``, tiling, one thread."""
     from vision.tiling import TiledDetector
     from vision.yolo_seg import YoloSegModel, instances_to_mask
-    detector = TiledDetector(YoloSegModel(DEFAULT_MODEL, confidence=0.3, threads=1))
+    detector = TiledDetector(YoloSegModel(model_path, confidence=confidence, threads=1), min_confidence=confidence)
     return lambda img: instances_to_mask(detector.detect(img), img.shape[:2])
+
+
+def _yolo_factory() -> Segmenter:
+    return yolo_segmenter()
 
 
 def _classical_factory() -> Segmenter:
@@ -74,8 +79,8 @@ class Counts:
         self.fn += int((~p & t).sum())
         self.pred += int(p.sum())
         self.true += int(t.sum())
-        self.pred_near += int((p & _within(t, TOLERANCE_PX)).sum())
-        self.true_near += int((t & _within(p, TOLERANCE_PX)).sum())
+        self.pred_near += int((p & within_px(t, TOLERANCE_PX)).sum())
+        self.true_near += int((t & within_px(p, TOLERANCE_PX)).sum())
 
     def metrics(self) -> dict[str, float]:
         precision = self.tp / max(self.tp + self.fp, 1)
@@ -94,7 +99,7 @@ def _f1(p: float, r: float) -> float:
     return 2 * p * r / (p + r) if p + r > 0 else 0.0
 
 
-def _within(mask: np.ndarray, radius_px: float) -> np.ndarray:
+def within_px(mask: np.ndarray, radius_px: float) -> np.ndarray:
     """Pixels within radius_px (Euclidean) of any True pixel of mask."""
     if not mask.any():
         return np.zeros_like(mask)
