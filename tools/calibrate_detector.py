@@ -30,7 +30,7 @@ import numpy as np
 from drivers.sim.road import remove_crack
 from rover.errors import RoverError
 from tools.calibrate_hfr import training_stems
-from tools.eval import Counts
+from tools.eval import Counts, within_px
 from vision.detector_calibration import DecodeSettings, file_sha256, fit_platt, save_decode_settings
 from vision.tiling import MIN_CONFIDENCE, TiledDetector
 from vision.yolo_seg import YoloSegModel, instances_to_mask
@@ -39,17 +39,11 @@ CRACK_SHARE = 0.5       # an instance is a crack when this share of its mask is 
 NEAR_PX = 2.0
 
 
-def _near(truth: np.ndarray) -> np.ndarray:
-    if not truth.any():
-        return np.zeros_like(truth)
-    return cv2.distanceTransform((~truth).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) <= NEAR_PX
-
-
 def instance_labels(model: YoloSegModel, photos: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
     """Raw scores of every instance the model finds, and whether each is a real crack."""
     scores, labels = [], []
     for img, truth in photos:
-        near = _near(truth)
+        near = within_px(truth, NEAR_PX)
         for inst in model.predict(img):
             x0, y0, x1, y1 = inst.box
             share = near[y0:y1, x0:x1][inst.mask].mean()
@@ -78,14 +72,15 @@ def calibrate(model_path: Path, data: Path, split: Path, thresholds: list[float]
         photos.append((img, mask > 127))
     photos += [(remove_crack(img, truth), np.zeros_like(truth)) for img, truth in list(photos)]
     sha = file_sha256(model_path)
+    # one session for the whole grid: each threshold first decodes raw, then calibrated
+    model = YoloSegModel(model_path, calibrated=False)
     best: tuple[float, DecodeSettings] | None = None
     for mt in thresholds:
-        raw = YoloSegModel(model_path, confidence=0.01, mask_threshold=mt, calibrated=False)
-        scores, labels = instance_labels(raw, photos)
+        model.mask_threshold, model.decode, model.confidence = mt, None, 0.01
+        scores, labels = instance_labels(model, photos)
         a, b = fit_platt(scores, labels)
         s = DecodeSettings(sha, mt, a, b)
-        model = YoloSegModel(model_path, confidence=floor, mask_threshold=mt, calibrated=False)
-        model.decode = s
+        model.decode, model.confidence = s, floor
         m = score_detector(model, photos, floor)
         objective = (m["f1"] + m["f1_tol2"]) / 2
         say(f"mask threshold {mt:.2f}: {len(scores)} instances ({int(labels.sum())} cracks), "
