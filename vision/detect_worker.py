@@ -157,12 +157,13 @@ class DetectWorker:
                 continue
             strip_inst = Instance((x0 + stretch.u0, y0 + stretch.v0, x1 + stretch.u0, y1 + stretch.v0),
                                   mask, inst.confidence, inst.class_id)
-            if crack_length_px(mask) * stretch.mm_per_px < self.cfg.min_length_mm:
+            length_px = crack_length_px(mask)
+            if length_px * stretch.mm_per_px < self.cfg.min_length_mm:
                 with self._lock:
                     self.counts["specks"] += 1
                 continue
             crack_id, is_new = self._crack_id(strip_inst)
-            rec = self._record(stretch, strip_inst, crack_id)
+            rec = self._record(stretch, strip_inst, crack_id, length_px)
             self._out.write(json.dumps(rec, separators=(",", ":")) + "\n")
             self._out.flush()
             with self._lock:
@@ -191,12 +192,12 @@ class DetectWorker:
         del self._recent[:-REMEMBERED_INSTANCES]
 
     @staticmethod
-    def _record(stretch: StripStretch, inst: Instance, crack_id: int) -> dict:
+    def _record(stretch: StripStretch, inst: Instance, crack_id: int, length_px: float) -> dict:
         x0, y0, x1, y1 = inst.box
         ys, xs = np.nonzero(inst.mask)
         centroid = np.array([[xs.mean() + x0, ys.mean() + y0]])
         run_xy = stretch.pixel_to_run(centroid)[0]
-        length_m = crack_length_px(inst.mask) * stretch.mm_per_px / 1000.0
+        length_m = length_px * stretch.mm_per_px / 1000.0
         return {"t_ns": int(stretch.t_ns), "stretch": int(stretch.index), "crack_id": crack_id,
                 "bbox_px": [x0, y0, x1, y1],
                 "mask": {"format": "rle", "size": [y1 - y0, x1 - x0], "counts": rle_encode(inst.mask)},
