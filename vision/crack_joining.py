@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vision.metrics import neighbour_count
+
 
 @dataclass(frozen=True)
 class JoinRule:
@@ -35,10 +37,7 @@ def crack_ends(skel: np.ndarray, labels: np.ndarray, reach_px: int = 8,
     whole skeleton, so an end is never invented where a window cuts a crack.
     """
     s = skel.astype(bool)
-    pad = np.pad(s, 1)
-    nb = sum(np.roll(np.roll(pad, dy, 0), dx, 1) for dy in (-1, 0, 1) for dx in (-1, 0, 1)
-             if dy or dx)[1:-1, 1:-1]
-    ys, xs = np.nonzero(s & (nb == 1))
+    ys, xs = np.nonzero(neighbour_count(s) == 1)
     if where is not None:
         r0, r1, c0, c1 = where
         keep = (ys >= r0) & (ys < r1) & (xs >= c0) & (xs < c1)
@@ -92,22 +91,31 @@ def aligned_pairs(ends: np.ndarray, rule: JoinRule = JoinRule()) -> list[tuple[i
     return sorted(pairs)
 
 
+class UnionFind:
+    """Disjoint sets of integer labels; a set is named by its smallest label."""
+
+    def __init__(self) -> None:
+        self.parent: dict[int, int] = {}
+
+    def find(self, a: int) -> int:
+        self.parent.setdefault(a, a)
+        while self.parent[a] != a:
+            self.parent[a] = self.parent[self.parent[a]]
+            a = self.parent[a]
+        return a
+
+    def union(self, a: int, b: int) -> None:
+        ra, rb = self.find(a), self.find(b)
+        if ra != rb:
+            self.parent[max(ra, rb)] = min(ra, rb)
+
+
 def join_labels(labels: np.ndarray, pairs: list[tuple[int, int]]) -> np.ndarray:
     """Relabel so joined fragments share the smallest label of their group (0 stays 0)."""
     if not pairs:
         return labels
-    top = int(labels.max())
-    parent = np.arange(top + 1)
-
-    def find(a: int) -> int:
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = int(parent[a])
-        return a
-
+    uf = UnionFind()
     for a, b in pairs:
-        ra, rb = find(a), find(b)
-        if ra != rb:
-            parent[max(ra, rb)] = min(ra, rb)
-    roots = np.array([find(i) for i in range(top + 1)])
+        uf.union(a, b)
+    roots = np.array([uf.find(i) for i in range(int(labels.max()) + 1)])
     return roots[labels]

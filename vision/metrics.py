@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import cv2
 import numpy as np
 
-from vision.crack_joining import JoinRule, aligned_pairs, crack_ends, join_labels
+if TYPE_CHECKING:  # vision.crack_joining builds on this module's skeleton helpers
+    from vision.crack_joining import JoinRule
 
 DetectionState = Literal["Success", "Omission", "Noise", "Failure"]
 
@@ -264,6 +265,7 @@ def logical_labels(mask: np.ndarray, gap_px: int = 5, min_length_px: float = 10.
     n, lab = cv2.connectedComponents(bridge.astype(np.uint8), connectivity=8)
     lab = np.where(m, lab, 0)
     if join is not None and n > 2:
+        from vision.crack_joining import aligned_pairs, crack_ends, join_labels
         skel = skeletonize(m)
         lab = join_labels(lab, aligned_pairs(crack_ends(skel, np.where(skel, lab, 0), join.reach_px), join))
     out = np.zeros(lab.shape, np.int32)

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from vision import metrics as M
-from vision.crack_joining import JoinRule, aligned_pairs, crack_ends
+from vision.crack_joining import JoinRule, UnionFind, aligned_pairs, crack_ends
 
 
 @dataclass
@@ -67,23 +67,6 @@ class Crack:
     def measure(self) -> M.CrackMeasure:
         return M.CrackMeasure(self.id, self.area_px, self.length_px, self.mean_width_px, self.max_width_px,
                               self.branches, (self.u_min, 0, self.u_max + 1, 0))
-
-
-class _UnionFind:
-    def __init__(self) -> None:
-        self.parent: dict[int, int] = {}
-
-    def find(self, a: int) -> int:
-        self.parent.setdefault(a, a)
-        while self.parent[a] != a:
-            self.parent[a] = self.parent[self.parent[a]]
-            a = self.parent[a]
-        return a
-
-    def union(self, a: int, b: int) -> None:
-        ra, rb = self.find(a), self.find(b)
-        if ra != rb:
-            self.parent[max(ra, rb)] = min(ra, rb)
 
 
 class CrackIndex:
@@ -190,8 +173,8 @@ class CrackIndex:
             f = self.fragments[int(f_id)]
             setattr(f, attr, type(getattr(f, attr))(getattr(f, attr) + s))
 
-    def _join_borders(self) -> _UnionFind:
-        uf = _UnionFind()
+    def _join_borders(self) -> UnionFind:
+        uf = UnionFind()
         for (tu, tv), b in self._borders.items():
             for other, mine_side, their_side in (((tu + 1, tv), "right", "left"), ((tu, tv + 1), "bottom", "top")):
                 o = self._borders.get(other)
