@@ -131,7 +131,8 @@ class CrackSegLoss(v8SegmentationLoss):
         # method's losses affordable on a CPU (4-5x slower per epoch before).
         key = torch.cat([xyxy, gt_mask.sum(dim=(1, 2))[:, None]], 1)
         _, group = torch.unique(key, dim=0, return_inverse=True)
-        firsts = [int(torch.nonzero(group == g)[0]) for g in range(int(group.max()) + 1)]
+        members = [torch.nonzero(group == g).flatten() for g in range(int(group.max()) + 1)]
+        firsts = [int(rows[0]) for rows in members]
         if o.width_dice_alpha > 0:
             w_first = width_weights(gt_mask[firsts], o.width_dice_alpha)
             w = w_first[group] * inside
@@ -142,8 +143,7 @@ class CrackSegLoss(v8SegmentationLoss):
             pad = self.kernels.shape[-1] // 2
             h, w_ = gt_mask.shape[1:]
             terms = []
-            for g, first in enumerate(firsts):
-                rows = torch.nonzero(group == g).flatten()
+            for rows, first in zip(members, firsts):
                 x1, y1, x2, y2 = xyxy[first].tolist()
                 # crop_mask keeps columns c with x1 <= c < x2 (rows alike)
                 c0, c1 = max(0, math.ceil(x1)), min(w_, math.ceil(x2))
@@ -157,8 +157,8 @@ class CrackSegLoss(v8SegmentationLoss):
                 resp_g = F.conv2d(sg, self.kernels, padding=pad)
                 terms.append((resp_p - resp_g).abs().sum(dim=(1, 2, 3)))
             diff = torch.zeros(len(group), dtype=prob.dtype, device=prob.device)
-            for g, t in enumerate(terms):
-                diff = diff.index_add(0, torch.nonzero(group == g).flatten(), t)
+            for rows, t in zip(members, terms):
+                diff = diff.index_add(0, rows, t)
             norm = inside.sum(dim=(1, 2)).clamp(min=1.0) * self.kernels.shape[0]
             loss = loss + o.orient_proto_weight * (diff / norm / area.clamp(min=1e-3) ** 0.5).sum()
         return loss
