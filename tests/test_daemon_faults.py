@@ -78,7 +78,6 @@ def test_bundle_size_limit_is_a_disk_full_fault(tmp_path):
     _assert_fault_closed(bundle, "DiskFullError")
 
 
-
 @contextlib.contextmanager
 def tiny_tmpfs(mnt, size: str):
     """A real filesystem of ``size`` mounted at ``mnt`` (skips where mounting is not allowed)."""
@@ -91,6 +90,7 @@ def tiny_tmpfs(mnt, size: str):
         yield mnt
     finally:
         subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
 
 def test_tiny_filesystem_fills_up_and_faults_with_the_bundle_sound(tmp_path):
     with tiny_tmpfs(tmp_path / "tiny", "3m") as mnt:

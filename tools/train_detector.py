@@ -55,6 +55,7 @@ def build_yolo_dataset(data_dir: Path, split: dict, work_dir: Path, opts: LabelO
     ``crack_free_copies`` adds, for every training photo, the same photo with its crack painted
     out (drivers.sim.road.remove_crack) and an empty label: sound pavement, which every CFD
     photo lacks and a rover mostly drives over."""
+    from drivers.sim.road import remove_crack
     root = work_dir / "dataset"
     if root.exists():
         shutil.rmtree(root)
@@ -71,7 +72,6 @@ def build_yolo_dataset(data_dir: Path, split: dict, work_dir: Path, opts: LabelO
             shutil.copy(img_path, root / "images" / part / img_path.name)
             (root / "labels" / part / f"{stem}.txt").write_text("\n".join(lines) + ("\n" if lines else ""))
             if crack_free_copies and part == "train":
-                from drivers.sim.road import remove_crack
                 clean = remove_crack(cv2.imread(str(img_path), cv2.IMREAD_COLOR), mask > 0)
                 cv2.imwrite(str(root / "images" / part / f"{stem}_sound.png"), clean)
                 (root / "labels" / part / f"{stem}_sound.txt").write_text("")
@@ -87,6 +87,7 @@ def train(args: argparse.Namespace) -> dict:
     import torch
     from tools.yolo_losses import CrackSegTrainer, LossOptions
 
+    from vision.detector_calibration import settings_path
     torch.set_num_threads(args.threads)
     # Ultralytics resets torch to cpu_count - 1 threads when it selects the CPU (1 on a
     # 2-core machine), which halved training speed here: make it use what we asked for.
@@ -124,9 +125,8 @@ def train(args: argparse.Namespace) -> dict:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     shutil.copy(onnx_path, out)
-    stale = out.with_name(out.stem + ".decode.json")
-    if stale.exists():   # made for the previous file: YoloSegModel would refuse the pair
-        stale.unlink()
+    # the old decode settings were made for the previous file: YoloSegModel would refuse the pair
+    settings_path(out).unlink(missing_ok=True)
     print(f"{out}: now fit its decode settings: python -m tools.calibrate_detector --model {out}")
     record = {
         "model": str(out), "arch": args.arch, "imgsz": args.imgsz, "epochs": int(trainer.epochs), "hours_budget": args.hours,
