@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from vision.crack_joining import UnionFind
 from vision.yolo_seg import Instance, YoloSegModel
 
 MIN_CONFIDENCE = 0.3
@@ -69,21 +70,14 @@ def merge_instances(seen: list[Seen], min_confidence: float = MIN_CONFIDENCE,
     """Group touching instances and aggregate each group into one instance (see module doc)."""
     seen = [s for s in seen if s.instance.confidence >= min_confidence]
     n = len(seen)
-    parent = list(range(n))
-
-    def find(i: int) -> int:
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
+    uf = UnionFind()
     for i in range(n):
         for j in range(i + 1, n):
-            if find(i) != find(j) and _touching(seen[i].instance, seen[j].instance, gap_px):
-                parent[find(i)] = find(j)
+            if uf.find(i) != uf.find(j) and _touching(seen[i].instance, seen[j].instance, gap_px):
+                uf.union(i, j)
     groups: dict[int, list[Seen]] = {}
     for i in range(n):
-        groups.setdefault(find(i), []).append(seen[i])
+        groups.setdefault(uf.find(i), []).append(seen[i])
     merged = []
     for members in groups.values():
         inst = _aggregate(members)
