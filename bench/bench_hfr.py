@@ -34,9 +34,10 @@ def val_stems(split: Path) -> list[str]:
 
 def yolo_seed_function(confidence: float):
     """Seeds from the shipped model at another (calibrated) confidence floor than the method's 0.3."""
-    from tools.eval import yolo_segmenter
-    seg = yolo_segmenter(confidence=confidence)
-    return lambda img, truth: seg(img) > 0
+    from tools.eval import yolo_seed_maps
+    from vision.refine_variants import split_seeds
+    seg = yolo_seed_maps(confidence=confidence)
+    return lambda img, truth: split_seeds(seg(img))
 
 
 def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg, yolo_confidence: float | None = None) -> dict:
@@ -48,7 +49,7 @@ def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg, yolo_confidenc
         classical = base_detector("classical")
     except (ImportError, KeyError) as e:
         print(f"(no classical detector: hfr-only skipped: {e})", file=sys.stderr)
-    names = ["yolo", *STAGES, "hfr-only"] if classical else ["yolo", *STAGES]
+    names = ["yolo", *STAGES, "yolo+hfr (masks only)"] + (["hfr-only"] if classical else [])
     counts = {n: [M.PixelCounts(), M.PixelCounts(), [], {}] for n in names}
     yolo = None
     if seeds != "yolo":
@@ -63,19 +64,22 @@ def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg, yolo_confidenc
         img, truth = read_pair(data, stem)
         mpix += img.shape[0] * img.shape[1] / 1e6
         t0 = time.perf_counter()
-        seed = make_seed(img, truth)
+        seed, prob = make_seed(img, truth)
         t_seed += time.perf_counter() - t0
         if yolo is not None:
             t0 = time.perf_counter()
             yolo(img)
             t_yolo += time.perf_counter() - t0
         t0 = time.perf_counter()
-        a = analyse(img, seed, cfg)
+        a = analyse(img, seed, cfg, prob)
         full = condition(a, cfg, "full").mask if a is not None else np.zeros_like(truth)
         t_refine += time.perf_counter() - t0
         preds = {"yolo": seed, "yolo+hfr": full}
         for n in ("yolo+dilation", "yolo+erosion"):
             preds[n] = condition(a, cfg, STAGES[n]).mask if a is not None else np.zeros_like(truth)
+        # the on-board detections carry masks only, not the model's mask probability
+        am = analyse(img, seed, cfg) if prob is not None else a
+        preds["yolo+hfr (masks only)"] = condition(am, cfg, "full").mask if am is not None else np.zeros_like(truth)
         if classical:
             cs = np.asarray(classical(img)) > 0
             ca = analyse(img, cs, cfg)

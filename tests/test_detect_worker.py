@@ -12,6 +12,7 @@ from rover.config import DetectConfig
 from rover.errors import ModelError, VisionError
 from vision.detect_worker import (DETECTIONS_FILE, DetectWorker, crack_length_px, rle_decode, rle_encode,
                                   skeleton_length_px)
+from vision.mask_codec import probability_decode, probability_encode
 from vision.types import StripStretch
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -68,6 +69,9 @@ def test_detections_are_written_with_strip_geometry(tmp_path):
         assert d["chainage_m"] == pytest.approx((xs.mean() + x0) / 1000, abs=1e-3)
         assert d["lateral_m"] == pytest.approx((160 - ys.mean() - y0) / 1000, abs=1e-3)
         assert 0 < d["length_m"] <= 1.5 * np.hypot(x1 - x0, y1 - y0) / 1000 + 1e-3 and 0.3 <= d["confidence"] <= 1
+        # the model's mask probability travels with the mask, for the offline refinement
+        prob = probability_decode(d["probability"], mask.shape)
+        assert (prob[mask] >= 0.96).all() and prob.max() <= 1 and (prob[~mask] < 0.98).all()
     # the operator is told once per crack, with an event
     ids = {d["crack_id"] for d in lines}
     assert len(rec.messages) == len(ids)
@@ -135,6 +139,15 @@ def test_rle_and_length_helpers():
         m = rng.random((rng.integers(1, 9), rng.integers(1, 9))) > 0.5
         assert (rle_decode(rle_encode(m), m.shape) == m).all()
     assert rle_encode(np.array([[True, True], [False, True]])) == [0, 2, 1, 1]
+    with pytest.raises(ValueError, match="covers"):
+        rle_decode([1, 2], (2, 2))
+    p = rng.random((7, 11)).astype(np.float32)
+    back = probability_decode(probability_encode(p), p.shape)
+    hi = p >= 0.5
+    assert np.abs(back[hi] - p[hi]).max() <= 0.5 / 255 + 1e-6 and (back[~hi] == 0).all()
+    for bad in ({"format": "png-u8", "data": "@@@"}, {"format": "raw"}, probability_encode(p[:3])):
+        with pytest.raises(ValueError):
+            probability_decode(bad, p.shape)
     diag = np.eye(50, dtype=bool)
     assert skeleton_length_px(diag) == pytest.approx(49 * np.sqrt(2))
     bar = np.zeros((20, 100), bool)

@@ -1,4 +1,5 @@
 """Each HFR stage on synthetic pavement with a crack of known geometry."""
+import cv2
 import numpy as np
 import pytest
 
@@ -70,18 +71,26 @@ def test_membership_higher_on_crack_than_background():
     assert ((mem.lambda1 >= 0) & (mem.lambda1 <= 1)).all()
 
 
-def test_dilation_raises_recall_erosion_raises_precision():
+@pytest.mark.parametrize("growth", ["along", "ridge"])
+def test_dilation_raises_recall_erosion_raises_precision(growth):
     img, truth = scene()
     thin = truth.copy()
     thin[:, 136:164] = False                                   # seed missing a piece
     cfg = HfrConfig()
     cfg.morphology.grow_steps = 40
+    cfg.morphology.growth = growth
     _, _, _, stats, mem = _stages(img, thin, cfg)
     c1 = morphology.dilate_phase(thin, mem, stats.roi, cfg.morphology)
     assert (c1 >= thin).all()
-    assert M.pixel_scores(c1, truth)["recall"] > M.pixel_scores(thin, truth)["recall"] + 0.03
     gap = truth[:, 136:164]
-    assert (c1[:, 136:164] & gap).sum() > 0.4 * gap.sum()     # the missing piece grows back (window reach)
+    if growth == "along":
+        assert M.pixel_scores(c1, truth)["recall"] > M.pixel_scores(thin, truth)["recall"] + 0.03
+        assert (c1[:, 136:164] & gap).sum() > 0.4 * gap.sum()     # the missing piece grows back (window reach)
+    else:   # a one-pixel centreline bridges the gap: the crack is whole again
+        assert (c1[:, 136:164] & gap).any(axis=0).all()
+        assert M.pixel_scores(c1, truth)["recall"] > M.pixel_scores(thin, truth)["recall"] + 0.01
+        n, _ = cv2.connectedComponents(c1.astype(np.uint8), connectivity=8)
+        assert n - 1 == 1
     assert M.pixel_scores(c1, truth)["precision"] > 0.9       # and nothing else did
     fat = coarse_seed(truth, gap=None)
     _, _, _, stats, mem = _stages(img, fat, cfg)
@@ -168,3 +177,72 @@ def test_growth_along_the_crack_extends_ends_without_fattening():
     p.growth = "ring"
     ring = morphology.dilate_phase(seed, mem, roi, p)
     assert ring[17:24, 17:53].all() and ring.sum() == 7 * 36     # the ring fattens it to 7 px
+
+
+def _branch_scene():
+    """A seeded main crack and a faint 1 px branch leaving it, which no seed covers."""
+    img, truth = scene(depth=60)
+    branch = np.zeros(truth.shape, np.uint8)
+    ys = int(np.nonzero(truth[:, 200])[0].mean())
+    cv2.line(branch, (200, ys), (260, ys + 55), 255, 1)
+    branch = (branch > 0) & ~truth
+    g = img[..., 0].astype(np.float32) - 100 * cv2.GaussianBlur(branch.astype(np.float32), (0, 0), 0.5)
+    img = cv2.cvtColor(np.clip(g, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+    return img, truth, branch
+
+
+def test_ridge_growth_follows_a_thin_branch_without_fattening():
+    img, truth, branch = _branch_scene()
+    cfg = HfrConfig()
+    cfg.morphology.growth = "ridge"
+    cfg.morphology.k1 = 0.05            # the branch is fainter than the crack the windows measured
+    cfg.morphology.ridge_min = 16.0
+    _, _, _, stats, mem = _stages(img, truth, cfg)
+    c1 = morphology.dilate_phase(truth, mem, stats.roi, cfg.morphology)
+    added = c1 & ~truth
+    near_branch = cv2.dilate(branch.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    reach = branch & stats.roi
+    assert (added & near_branch).sum() > 0.6 * reach.sum()        # the branch is followed...
+    assert (added & ~near_branch).sum() < 0.2 * added.sum()       # ...and little else (the junction)
+    assert added.sum() < 2 * reach.sum()          # one pixel wide (a 4-connected staircase on the diagonal)
+    # where the detector says "not a crack" (probability below prior_min), nothing grows
+    prob = np.where(truth, 0.99, 0.1).astype(np.float32)
+    assert not (morphology.dilate_phase(truth, mem, stats.roi, cfg.morphology, prob) & ~truth).any()
+    prob[near_branch] = 0.9
+    assert (morphology.dilate_phase(truth, mem, stats.roi, cfg.morphology, prob) & near_branch & ~truth).any()
+
+
+def test_erosion_keeps_what_the_detector_is_sure_of():
+    from vision.hfr.membership import Membership
+    h, w = 30, 60
+    c1 = np.zeros((h, w), bool)
+    c1[10:13, 5:55] = True
+    low = np.full((h, w), 0.01, np.float32)          # the image says "not crack" everywhere
+    mem = Membership(low, low, low, low)
+    p = morphology.MorphologyParams(k1=0.05, k2=0.1, min_area_px=5)
+    assert not morphology.erode_phase(c1, mem, p)[0].any()
+    sure = np.zeros((h, w), bool)
+    sure[11, 5:55] = True
+    kept, _ = morphology.erode_phase(c1, mem, p, sure)
+    assert (kept == sure).all()
+    # through refine(): a probability at or above protect_min protects the seed pixels
+    img, truth = scene()
+    prob = np.where(truth, 0.99, 0.0).astype(np.float32)
+    cfg = HfrConfig()
+    cfg.morphology.k1, cfg.morphology.k2 = 0.8, 0.95               # prune almost everything
+    bare = refine(img, truth, cfg, "erosion").mask
+    guarded = refine(img, truth, cfg, "erosion", probability=prob).mask
+    assert guarded.sum() == truth.sum() > bare.sum()
+    with pytest.raises(VisionError, match="probability shape"):
+        refine(img, truth, cfg, probability=prob[:10])
+
+
+def test_probability_map_merges_instances_or_says_unknown():
+    from vision.hfr.seeds import probability_map
+    a = Instance(0, 0, np.ones((4, 4), bool), 0.9, np.full((4, 4), 0.6, np.float32))
+    b = Instance(2, 2, np.ones((4, 4), bool), 0.8, np.full((4, 4), 0.95, np.float32))
+    p = probability_map([a, b], (8, 8))
+    assert p[0, 0] == pytest.approx(0.6) and p[3, 3] == pytest.approx(0.95) and p[7, 7] == 0
+    low = Instance(0, 0, np.ones((8, 8), bool), 0.1)                 # below the floor: ignored
+    assert probability_map([a, b, low], (8, 8)) is not None
+    assert probability_map([a, Instance(0, 0, np.ones((2, 2), bool), 0.9)], (8, 8)) is None

@@ -189,3 +189,27 @@ def test_simulated_bundle_without_strip_is_stitched_first(tmp_path):
     xs = [pt[0] for f in geo["features"] if f["properties"]["kind"] == "crack"
           for poly in f["geometry"]["coordinates"] for ring in poly for pt in ring]
     assert -0.5 < min(xs) and max(xs) < 2.0           # in the run frame, where the drive was
+
+
+def test_stored_mask_probability_reaches_the_refinement(tmp_path):
+    import json
+    from vision.hfr.bundle_seeds import DetectionSeeds
+    from vision.mask_codec import probability_encode, rle_decode
+    b, _ = make_bundle(tmp_path / "run", length_px=500, rle=True)
+    lines = [json.loads(x) for x in (b / "detections.jsonl").read_text().splitlines() if x.strip()]
+    out = []
+    for d in lines:
+        m = rle_decode(d["mask"]["counts"], tuple(d["mask"]["size"]))
+        d["probability"] = probability_encode(np.where(m, 0.99, 0.6).astype(np.float32))
+        out.append(json.dumps(d))
+    torn = dict(lines[0], probability={"format": "png-u8", "size": [1, 1], "data": "not base64!"})
+    (b / "detections.jsonl").write_text("\n".join(out + [json.dumps(torn)]) + "\n")
+    src = DetectionSeeds.load(b / "detections.jsonl")
+    assert len(src) == len(lines) and src.skipped_lines == 1       # the corrupt one only
+    x0, y0, x1, y1 = lines[0]["bbox_px"]
+    h, w = y1 - y0 + 20, x1 - x0 + 20
+    seed, conf, prob = src(x0 - 10, y0 - 10, np.zeros((h, w, 3), np.uint8), np.ones((h, w), bool))
+    assert prob is not None and seed.any()
+    assert np.allclose(prob[seed], 0.99, atol=0.005) and (prob[~seed] <= 0.6 + 0.005).all()
+    res = H.run_hfr(b, OPTS, say=lambda m: None)
+    assert len(res.cracks) == 1 and any("1 unreadable line(s)" in n for n in res.notes)

@@ -77,41 +77,50 @@ def coarse_truth_seed(img: np.ndarray, truth: np.ndarray, rng: np.random.Generat
 
 
 def seed_function(kind: str):
+    """``(img, truth) -> (bool seed, mask probability or None)`` for the named seeds."""
     if kind == "coarse-truth":
         rng = np.random.default_rng(0)
-        return lambda img, truth: coarse_truth_seed(img, truth, rng)
-    from vision.refine_variants import base_detector
-    det = base_detector(kind)
-    return lambda img, truth: np.asarray(det(img)) > 0
+        return lambda img, truth: (coarse_truth_seed(img, truth, rng), None)
+    from vision.refine_variants import seed_detector, split_seeds
+    det = seed_detector(kind)
+    return lambda img, truth: split_seeds(det(img))
 
 
 def calibrate(data: Path, stems: list[str], seeds: str, base: HfrConfig,
               k1_grid: list[float], k2_grid: list[float], log=print,
-              entropy_grid: list[float] | None = None) -> tuple[HfrConfig, dict]:
+              entropy_grid: list[float] | None = None, ridge_grid: list[float] | None = None,
+              protect_grid: list[float] | None = None) -> tuple[HfrConfig, dict]:
+    """The best (k1, k2, max_entropy_bits, ridge_min, protect_min) of the grid on ``stems``;
+    a grid left None is the base file's value alone."""
     make_seed = seed_function(seeds)
     prepared = []
     for stem in stems:
         img, truth = read_pair(data, stem)
-        prepared.append((analyse(img, make_seed(img, truth), base), truth))
+        seed, prob = make_seed(img, truth)
+        prepared.append((analyse(img, seed, base, prob), truth))
+    mb = base.morphology
     results = []
-    grid = [(k1, k2, e) for e in (entropy_grid or [base.morphology.max_entropy_bits])
+    grid = [(k1, k2, e, r, p) for e in (entropy_grid or [mb.max_entropy_bits])
+            for r in (ridge_grid or [mb.ridge_min]) for p in (protect_grid or [mb.protect_min])
             for k1 in k1_grid for k2 in k2_grid if k2 > k1]
-    for k1, k2, ent in grid:
-        cfg = dataclasses.replace(base, morphology=dataclasses.replace(base.morphology, k1=k1, k2=k2,
-                                                                       max_entropy_bits=ent))
+    for point in grid:
+        k1, k2, ent, ridge, protect = point
+        cfg = dataclasses.replace(base, morphology=dataclasses.replace(
+            mb, k1=k1, k2=k2, max_entropy_bits=ent, ridge_min=ridge, protect_min=protect))
         exact, tol = M.PixelCounts(), M.PixelCounts()
         for a, truth in prepared:
             pred = condition(a, cfg).mask if a is not None else np.zeros_like(truth)
             exact += M.pixel_counts(pred, truth)
             tol += M.pixel_counts(pred, truth, 2)
         score = (exact.f1 + tol.f1) / 2
-        results.append((score, k1, k2, ent, exact.f1, exact.iou, tol.f1))
-        log(f"k1 {k1:.2f} k2 {k2:.2f} entropy {ent:g} bits: F1 {exact.f1:.3f} IoU {exact.iou:.3f} F1@2px {tol.f1:.3f}")
+        results.append((score, point, exact.f1, exact.iou, tol.f1))
+        log(f"k1 {k1:.2f} k2 {k2:.2f} entropy {ent:g} bits ridge {ridge:g} protect {protect:g}: "
+            f"F1 {exact.f1:.3f} IoU {exact.iou:.3f} F1@2px {tol.f1:.3f}")
     if not results:
         raise ConfigError("empty (k1, k2) grid: every k2 must exceed some k1")
-    score, k1, k2, ent, f1, iou, f1t = max(results)
-    best = dataclasses.replace(base, morphology=dataclasses.replace(base.morphology, k1=k1, k2=k2,
-                                                                    max_entropy_bits=ent))
+    score, (k1, k2, ent, ridge, protect), f1, iou, f1t = max(results, key=lambda r: r[0])
+    best = dataclasses.replace(base, morphology=dataclasses.replace(
+        mb, k1=k1, k2=k2, max_entropy_bits=ent, ridge_min=ridge, protect_min=protect))
     return best, {"objective": round(score, 4), "f1": round(f1, 4), "iou": round(iou, 4), "f1_tol2": round(f1t, 4)}
 
 
@@ -138,6 +147,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--k2", default="0.45,0.55,0.65,0.75,0.85")
     ap.add_argument("--max-entropy", default=None,
                     help="grid of the entropy feedback's max_entropy_bits (default: the base file's value)")
+    ap.add_argument("--ridge-min", default=None, help="grid of morphology.ridge_min (default: the base file's)")
+    ap.add_argument("--protect-min", default=None, help="grid of morphology.protect_min (default: the base file's)")
     ap.add_argument("--base", type=Path, default=None, help="other parameters (default: the shipped file)")
     ap.add_argument("--out", type=Path, default=CALIBRATED)
     a = ap.parse_args(argv)
@@ -146,18 +157,23 @@ def main(argv: list[str] | None = None) -> int:
         base = load_hfr_config(a.base)
         t0 = time.perf_counter()
         best, scores = calibrate(a.data, stems, a.seeds, base, _floats(a.k1), _floats(a.k2),
-                                 entropy_grid=_floats(a.max_entropy) if a.max_entropy else None)
+                                 entropy_grid=_floats(a.max_entropy) if a.max_entropy else None,
+                                 ridge_grid=_floats(a.ridge_min) if a.ridge_min else None,
+                                 protect_grid=_floats(a.protect_min) if a.protect_min else None)
         info = {"date": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"), "data": str(a.data),
                 "split": str(a.split), "training_images": len(stems), "seeds": a.seeds,
                 "grid_k1": a.k1, "grid_k2": a.k2,
-                "grid_max_entropy_bits": a.max_entropy or base.morphology.max_entropy_bits, "objective": "mean of exact F1 and 2-px F1, pooled",
+                "grid_max_entropy_bits": a.max_entropy or base.morphology.max_entropy_bits,
+                "grid_ridge_min": a.ridge_min or base.morphology.ridge_min,
+                "grid_protect_min": a.protect_min or base.morphology.protect_min, "objective": "mean of exact F1 and 2-px F1, pooled",
                 **{f"train_{k}": v for k, v in scores.items()}, "seconds": round(time.perf_counter() - t0, 1)}
         write_calibrated(a.out, best, info)
     except (RoverError, KeyError) as e:
         print(f"calibrate_hfr: error: {e}", file=sys.stderr)
         return 1
-    print(f"calibrate_hfr: k1 {best.morphology.k1} k2 {best.morphology.k2} max_entropy_bits "
-          f"{best.morphology.max_entropy_bits} {scores} -> {a.out}")
+    m = best.morphology
+    print(f"calibrate_hfr: k1 {m.k1} k2 {m.k2} max_entropy_bits {m.max_entropy_bits} ridge_min {m.ridge_min} "
+          f"protect_min {m.protect_min} {scores} -> {a.out}")
     return 0
 
 

@@ -38,6 +38,23 @@ def yolo_segmenter(model_path: Path = DEFAULT_MODEL, confidence: float = 0.3) ->
     return lambda img: instances_to_mask(detector.detect(img), img.shape[:2])
 
 
+def yolo_seed_maps(model_path: Path = DEFAULT_MODEL, confidence: float = 0.3
+                   ) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """Like :func:`yolo_segmenter`, returning (0/255 mask, float32 mask probability): HFR seeds."""
+    from vision.hfr.seeds import Instance, probability_map
+    from vision.tiling import TiledDetector
+    from vision.yolo_seg import YoloSegModel, instances_to_mask
+    detector = TiledDetector(YoloSegModel(model_path, confidence=confidence, threads=1, keep_probability=True),
+                             min_confidence=confidence)
+
+    def seeds(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        found = detector.detect(img)
+        prob = probability_map([Instance(i.box[0], i.box[1], i.mask, i.confidence, i.probability) for i in found],
+                               img.shape[:2])
+        return instances_to_mask(found, img.shape[:2]), prob
+    return seeds
+
+
 def _yolo_factory() -> Segmenter:
     return yolo_segmenter()
 

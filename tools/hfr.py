@@ -97,7 +97,8 @@ def _seed_source(bundle: Path, variant: str, cfg: HfrConfig, say, notes: list[st
             from tools.eval import DEFAULT_MODEL
             from vision.tiling import TiledDetector
             from vision.yolo_seg import YoloSegModel
-            model = YoloSegModel(DEFAULT_MODEL, confidence=cfg.seeds.min_confidence, threads=1)
+            model = YoloSegModel(DEFAULT_MODEL, confidence=cfg.seeds.min_confidence, threads=1,
+                                 keep_probability=True)
             return InstanceDetectorSeeds(TiledDetector(model), f"yolo ({DEFAULT_MODEL.name}) run afresh by rover-hfr",
                                          cfg.seeds)
         if detector is not None:
@@ -171,9 +172,9 @@ def run_hfr(bundle: str | Path, opts: HfrOptions | None = None, cfg: HfrConfig |
                     if valid.any() and not valid.all():
                         # no-data pixels are black: a dark "crack" to any detector; make them plain road
                         bgr[~valid] = np.median(bgr[valid], axis=0).astype(np.uint8)
-                    seed, conf = source(wu0, wv0, bgr, valid)
+                    seed, conf, prob = source(wu0, wv0, bgr, valid)
                     if stages and seed.any():
-                        mask = refine(bgr, seed, cfg, stages).mask & valid
+                        mask = refine(bgr, seed, cfg, stages, probability=prob).mask & valid
                     else:
                         mask = seed & valid
                     core = (ov, ov + T, ov, ov + T)

@@ -25,6 +25,7 @@ import numpy as np
 
 from rover.config import DetectConfig
 from rover.errors import VisionError
+from vision.mask_codec import probability_encode, rle_decode, rle_encode  # noqa: F401 (rle_decode: re-exported)
 from vision.tiling import TiledDetector, _touching
 from vision.types import StripStretch
 from vision.yolo_seg import Instance, YoloSegModel
@@ -32,23 +33,6 @@ from vision.yolo_seg import Instance, YoloSegModel
 DETECTIONS_FILE = "detections.jsonl"
 CONTINUATION_GAP_PX = 6       # instances this close across a stretch border are one crack
 REMEMBERED_INSTANCES = 64     # recent instances kept to recognise continuations
-
-
-def rle_encode(mask: np.ndarray) -> list[int]:
-    """Row-major run lengths of a bool mask, starting with a (possibly empty) run of False."""
-    flat = mask.reshape(-1).astype(bool)
-    previous = np.concatenate([[False], flat[:-1]])
-    changes = np.flatnonzero(flat != previous)
-    return [int(r) for r in np.diff(np.concatenate([[0], changes, [flat.size]]))]
-
-
-def rle_decode(counts: list[int], shape: tuple[int, int]) -> np.ndarray:
-    """Inverse of :func:`rle_encode`."""
-    values = np.arange(len(counts)) % 2 == 1
-    flat = np.repeat(values, counts)
-    if flat.size != shape[0] * shape[1]:
-        raise ValueError(f"RLE covers {flat.size} pixels, shape {shape} has {shape[0] * shape[1]}")
-    return flat.reshape(shape)
 
 
 def crack_length_px(mask: np.ndarray) -> float:
@@ -91,7 +75,8 @@ class DetectWorker:
         self.bundle_dir = Path(bundle_dir)
         self.log_event = log_event
         self.notify = notify
-        model = YoloSegModel(cfg.model, confidence=cfg.confidence, threads=cfg.threads)
+        # the mask probability goes into the bundle too: the offline refinement decides with it
+        model = YoloSegModel(cfg.model, confidence=cfg.confidence, threads=cfg.threads, keep_probability=True)
         self.detector = TiledDetector(model, min_confidence=cfg.confidence)
         self._queue: queue.Queue = queue.Queue(maxsize=cfg.queue_size)
         self._stop = threading.Event()
@@ -152,11 +137,13 @@ class DetectWorker:
         instances = self.detector.detect(stretch.image, stretch.valid)
         for inst in instances:
             x0, y0, x1, y1 = inst.box
-            mask = inst.mask & stretch.valid[y0:y1, x0:x1]
+            seen = stretch.valid[y0:y1, x0:x1]
+            mask = inst.mask & seen
             if not mask.any():
                 continue
+            prob = None if inst.probability is None else np.where(seen, inst.probability, 0).astype(np.float32)
             strip_inst = Instance((x0 + stretch.u0, y0 + stretch.v0, x1 + stretch.u0, y1 + stretch.v0),
-                                  mask, inst.confidence, inst.class_id)
+                                  mask, inst.confidence, inst.class_id, prob)
             length_px = crack_length_px(mask)
             if length_px * stretch.mm_per_px < self.cfg.min_length_mm:
                 with self._lock:
@@ -198,12 +185,15 @@ class DetectWorker:
         centroid = np.array([[xs.mean() + x0, ys.mean() + y0]])
         run_xy = stretch.pixel_to_run(centroid)[0]
         length_m = length_px * stretch.mm_per_px / 1000.0
-        return {"t_ns": int(stretch.t_ns), "stretch": int(stretch.index), "crack_id": crack_id,
-                "bbox_px": [x0, y0, x1, y1],
-                "mask": {"format": "rle", "size": [y1 - y0, x1 - x0], "counts": rle_encode(inst.mask)},
-                "confidence": round(float(inst.confidence), 4),
-                "chainage_m": round(float(run_xy[0]), 4), "lateral_m": round(float(run_xy[1]), 4),
-                "length_m": round(length_m, 4), "area_px": int(inst.mask.sum())}
+        rec = {"t_ns": int(stretch.t_ns), "stretch": int(stretch.index), "crack_id": crack_id,
+               "bbox_px": [x0, y0, x1, y1],
+               "mask": {"format": "rle", "size": [y1 - y0, x1 - x0], "counts": rle_encode(inst.mask)},
+               "confidence": round(float(inst.confidence), 4),
+               "chainage_m": round(float(run_xy[0]), 4), "lateral_m": round(float(run_xy[1]), 4),
+               "length_m": round(length_m, 4), "area_px": int(inst.mask.sum())}
+        if inst.probability is not None:
+            rec["probability"] = probability_encode(inst.probability)
+        return rec
 
     def close(self, timeout_s: float = 30.0) -> None:
         """Finish the queued stretches (bounded by timeout_s), then release the file and model."""

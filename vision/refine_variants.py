@@ -9,7 +9,9 @@
 | `hfr-only` | the classical detector (no learning) | full HFR |
 
 The detectors are taken from ``tools.eval.VARIANTS`` (``yolo``, ``classical``) when first
-called, so importing this module loads no model.
+called, so importing this module loads no model. YOLO seeds come with the model's mask
+probability (``tools.eval.yolo_seed_maps``), which the refinement uses; a seed detector may
+return a mask alone or a (mask, probability) pair.
 """
 from __future__ import annotations
 
@@ -20,6 +22,7 @@ import numpy as np
 from vision.hfr.refine import HfrConfig, Stages, load_hfr_config, refine
 
 MaskFn = Callable[[np.ndarray], np.ndarray]
+SeedFn = Callable[[np.ndarray], "np.ndarray | tuple[np.ndarray, np.ndarray | None]"]
 
 # variant -> (seed detector, HFR stages or None)
 VARIANT_PLAN: dict[str, tuple[str, Stages | None]] = {
@@ -38,25 +41,41 @@ def base_detector(name: str) -> MaskFn:
     return made
 
 
+def seed_detector(name: str) -> SeedFn:
+    """Seeds for the refinement: YOLO with its mask probability, any other detector's mask."""
+    if name == "yolo":
+        from tools.eval import yolo_seed_maps
+        return yolo_seed_maps()
+    return base_detector(name)
+
+
+def split_seeds(out) -> tuple[np.ndarray, np.ndarray | None]:
+    """(bool seed mask, probability or None) from what a seed detector returned."""
+    if isinstance(out, tuple):
+        mask, prob = out
+        return np.asarray(mask) > 0, prob
+    return np.asarray(out) > 0, None
+
+
 class RefinedVariant:
     """Seeds from ``base`` refined by the given HFR ``stages``."""
 
-    def __init__(self, base: MaskFn, stages: Stages, cfg: HfrConfig | None = None):
+    def __init__(self, base: SeedFn, stages: Stages, cfg: HfrConfig | None = None):
         self.base = base
         self.stages = stages
         self.cfg = cfg or load_hfr_config()
 
     def __call__(self, image_bgr: np.ndarray) -> np.ndarray:
-        seed = np.asarray(self.base(image_bgr)) > 0
-        return refine(image_bgr, seed, self.cfg, self.stages).mask.astype(np.uint8) * 255
+        seed, prob = split_seeds(self.base(image_bgr))
+        return refine(image_bgr, seed, self.cfg, self.stages, probability=prob).mask.astype(np.uint8) * 255
 
 
-def make_variant(name: str, cfg: HfrConfig | None = None, base: MaskFn | None = None) -> MaskFn:
+def make_variant(name: str, cfg: HfrConfig | None = None, base: SeedFn | None = None) -> MaskFn:
     """Build variant ``name``; ``base`` overrides its seed detector (tests, calibration)."""
     if name not in VARIANT_PLAN:
         raise KeyError(f"unknown refinement variant {name!r} (known: {', '.join(VARIANT_PLAN)})")
     seed_name, stages = VARIANT_PLAN[name]
-    return RefinedVariant(base or base_detector(seed_name), stages, cfg)
+    return RefinedVariant(base or seed_detector(seed_name), stages, cfg)
 
 
 def factories() -> dict[str, Callable[[], MaskFn]]:

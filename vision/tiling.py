@@ -38,7 +38,8 @@ def tile_origins(length: int, tile: int, overlap: int) -> list[int]:
 
 def _shift(inst: Instance, dx: int, dy: int) -> Instance:
     x0, y0, x1, y1 = inst.box
-    return Instance((x0 + dx, y0 + dy, x1 + dx, y1 + dy), inst.mask, inst.confidence, inst.class_id)
+    return Instance((x0 + dx, y0 + dy, x1 + dx, y1 + dy), inst.mask, inst.confidence, inst.class_id,
+                    inst.probability)
 
 
 def _touching(a: Instance, b: Instance, gap_px: int) -> bool:
@@ -94,6 +95,14 @@ def _aggregate(members: list[Seen]) -> Instance | None:
     x1 = max(m.instance.box[2] for m in members); y1 = max(m.instance.box[3] for m in members)
     votes = np.zeros((y1 - y0, x1 - x0), np.float32)
     seen_weight = np.zeros_like(votes)
+    prob = None
+    if all(m.instance.probability is not None for m in members):
+        # the group's mask probability: the most confident member's answer at each pixel
+        prob = np.zeros_like(votes)
+        for m in members:
+            ix0, iy0, ix1, iy1 = m.instance.box
+            sub = prob[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0]
+            np.maximum(sub, m.instance.probability, out=sub)
     # one vote per tile: a tile's answer at a pixel is the union of its members there
     by_window: dict[tuple[int, int, int, int], list[Instance]] = {}
     for m in members:
@@ -118,7 +127,8 @@ def _aggregate(members: list[Seen]) -> Instance | None:
     ys, xs = np.nonzero(mask)
     bx0, by0, bx1, by1 = xs.min(), ys.min(), xs.max() + 1, ys.max() + 1
     return Instance((int(x0 + bx0), int(y0 + by0), int(x0 + bx1), int(y0 + by1)),
-                    mask[by0:by1, bx0:bx1], conf, members[0].instance.class_id)
+                    mask[by0:by1, bx0:bx1], conf, members[0].instance.class_id,
+                    None if prob is None else prob[by0:by1, bx0:bx1])
 
 
 class TiledDetector:

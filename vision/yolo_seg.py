@@ -29,6 +29,9 @@ class Instance:
     mask: np.ndarray                 # bool, shape (y1 - y0, x1 - x0)
     confidence: float
     class_id: int = 0
+    # the model's mask probability over the box (float32, same shape as mask), when asked for:
+    # the refinement trusts confident pixels and decides the unsure ones from the image
+    probability: np.ndarray | None = None
 
     @property
     def area_px(self) -> int:
@@ -70,10 +73,13 @@ class YoloSegModel:
 
     def __init__(self, path: str | Path, confidence: float = 0.3, iou: float = 0.5,
                  mask_threshold: float | None = None, box_pad_frac: float = 0.1, box_pad_px: int = 8,
-                 threads: int = 1, max_instances: int = 100, calibrated: bool = True):
+                 threads: int = 1, max_instances: int = 100, calibrated: bool = True,
+                 keep_probability: bool = False):
         """``confidence`` floors the calibrated score when the model has decode settings
         (vision.detector_calibration), else the raw one; ``mask_threshold`` None = the model's
-        own (else 0.5); ``calibrated=False`` ignores the settings (to fit new ones)."""
+        own (else 0.5); ``calibrated=False`` ignores the settings (to fit new ones);
+        ``keep_probability`` fills each Instance's ``probability`` (for the offline refinement)."""
+        self.keep_probability = keep_probability
         self.path = Path(path)
         self.confidence = confidence
         self.iou = iou
@@ -182,13 +188,17 @@ class YoloSegModel:
             y0 = int(np.clip(np.floor(box[1] - pad), 0, h)); y1 = int(np.clip(np.ceil(box[3] + pad), 0, h))
             if x1 <= x0 or y1 <= y0:
                 continue
-            mask = self._crop_mask(logit, (x0, y0, x1, y1), scale, pad_x, pad_y)
+            sampled = self._crop_logit(logit, (x0, y0, x1, y1), scale, pad_x, pad_y)
+            # sigmoid(x) > t  <=>  x > logit(t)
+            t = self.mask_threshold
+            mask = sampled > np.log(t / (1.0 - t))
             if mask.any():
-                instances.append(Instance((x0, y0, x1, y1), mask, float(score), int(cid)))
+                prob = (1.0 / (1.0 + np.exp(-np.clip(sampled, -30, 30)))).astype(np.float32) if self.keep_probability else None
+                instances.append(Instance((x0, y0, x1, y1), mask, float(score), int(cid), prob))
         return instances
 
-    def _crop_mask(self, logit: np.ndarray, box: tuple[int, int, int, int], scale: float,
-                   pad_x: int, pad_y: int) -> np.ndarray:
+    def _crop_logit(self, logit: np.ndarray, box: tuple[int, int, int, int], scale: float,
+                    pad_x: int, pad_y: int) -> np.ndarray:
         """Sample the prototype-resolution logit map bilinearly at the pixels of an image box."""
         x0, y0, x1, y1 = box
         # image pixel centre -> input pixel -> prototype pixel (centres aligned)
@@ -198,8 +208,5 @@ class YoloSegModel:
         vs = ((np.arange(y0, y1) + 0.5) * scale + pad_y) * sy - 0.5
         map_x = np.broadcast_to(us[None, :], (y1 - y0, x1 - x0)).astype(np.float32)
         map_y = np.broadcast_to(vs[:, None], (y1 - y0, x1 - x0)).astype(np.float32)
-        sampled = cv2.remap(logit.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR,
-                            borderMode=cv2.BORDER_REPLICATE)
-        # sigmoid(x) > t  <=>  x > logit(t)
-        t = self.mask_threshold
-        return sampled > np.log(t / (1.0 - t))
+        return cv2.remap(logit.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)

@@ -1,7 +1,8 @@
 """Seed sources for refining a strip window: the bundle's detections, or a fresh detector.
 
-A source is called with a strip window ``(u0, v0, bgr, valid)`` and returns the seed
-mask C0 and the per-pixel seed confidence of that window (stage 1, :mod:`vision.hfr.seeds`).
+A source is called with a strip window ``(u0, v0, bgr, valid)`` and returns a
+:class:`SeedWindow`: the seed mask C0, the per-pixel seed confidence and, when the detector
+gives it, its mask probability (stage 1, :mod:`vision.hfr.seeds`).
 """
 from __future__ import annotations
 
@@ -9,19 +10,31 @@ import bisect
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import Callable, NamedTuple, Protocol
 
 import cv2
 import numpy as np
 
 from rover.errors import BundleError
-from vision.hfr.seeds import Instance, SeedParams, merge_instances
+from vision.hfr.seeds import Instance, SeedParams, merge_instances, probability_map
+from vision.mask_codec import probability_decode, rle_decode
+
+
+class SeedWindow(NamedTuple):
+    mask: np.ndarray                      # bool, C0
+    confidence: np.ndarray                # float32, per-pixel seed confidence
+    probability: np.ndarray | None = None  # float32, the detector's mask probability, if known
+
+    @classmethod
+    def empty(cls, shape: tuple[int, int]) -> "SeedWindow":
+        z = np.zeros(shape, bool)
+        return cls(z, z.astype(np.float32), None)
 
 
 class SeedSource(Protocol):
     description: str
 
-    def __call__(self, u0: int, v0: int, bgr: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+    def __call__(self, u0: int, v0: int, bgr: np.ndarray, valid: np.ndarray) -> SeedWindow: ...
 
 
 @dataclass
@@ -29,6 +42,7 @@ class StripInstance:
     bbox: tuple[int, int, int, int]       # u0, v0, u1, v1 strip px, exclusive
     mask: np.ndarray                      # (v1 - v0) x (u1 - u0) bool
     confidence: float
+    probability: np.ndarray | None = None  # the detector's mask probability over the box, if stored
 
 
 def _decode_mask(rec: dict, bbox: tuple[int, int, int, int]) -> np.ndarray:
@@ -36,14 +50,8 @@ def _decode_mask(rec: dict, bbox: tuple[int, int, int, int]) -> np.ndarray:
     h, w = v1 - v0, u1 - u0
     m = rec.get("mask", rec)
     if isinstance(m, dict) and ("rle" in m or m.get("format") == "rle"):
-        # run lengths over the bbox, row-major, starting with a run of zeros (vision.detect_worker)
-        counts = np.asarray(m["counts"] if "counts" in m else m["rle"], np.int64)
-        vals = np.zeros(counts.size, np.uint8)
-        vals[1::2] = 1
-        flat = np.repeat(vals, counts)
-        if flat.size != h * w:
-            raise ValueError(f"RLE covers {flat.size} pixels, bbox has {h * w}")
-        return flat.reshape(h, w).astype(bool)
+        # run lengths over the bbox, row-major, starting with a run of zeros (vision.mask_codec)
+        return rle_decode(m["counts"] if "counts" in m else m["rle"], (h, w))
     polys = None
     if isinstance(m, dict):
         polys = m.get("polygons") or ([m["polygon"]] if "polygon" in m else None)
@@ -87,7 +95,10 @@ class DetectionSeeds:
                 if len(bbox) != 4 or bbox[2] <= bbox[0] or bbox[3] <= bbox[1]:
                     raise ValueError(f"bad bbox {b!r}")
                 conf = float(rec.get("confidence", rec.get("conf", rec.get("score", 1.0))))
-                out.append(StripInstance(bbox, _decode_mask(rec, bbox), conf))
+                prob = None
+                if "probability" in rec:
+                    prob = probability_decode(rec["probability"], (bbox[3] - bbox[1], bbox[2] - bbox[0]))
+                out.append(StripInstance(bbox, _decode_mask(rec, bbox), conf, prob))
             except (ValueError, KeyError, TypeError, IndexError, json.JSONDecodeError):
                 skipped += 1          # a torn or foreign line must not sink the whole run
         out.sort(key=lambda i: i.bbox[0])
@@ -109,9 +120,9 @@ class DetectionSeeds:
             a0, b0, a1, b1 = inst.bbox
             if a1 <= u0 or b1 <= v0 or a0 >= u0 + w or b0 >= v0 + h:
                 continue
-            near.append(Instance(a0 - u0, b0 - v0, inst.mask, inst.confidence))
+            near.append(Instance(a0 - u0, b0 - v0, inst.mask, inst.confidence, inst.probability))
         seed, conf = merge_instances(near, (h, w), self.params)
-        return seed & valid, conf
+        return SeedWindow(seed & valid, conf, probability_map(near, (h, w), self.params))
 
 
 @dataclass
@@ -124,11 +135,10 @@ class DetectorSeeds:
 
     def __call__(self, u0, v0, bgr, valid):
         if not valid.any():
-            z = np.zeros(valid.shape, bool)
-            return z, z.astype(np.float32)
+            return SeedWindow.empty(valid.shape)
         m = np.asarray(self.detect(bgr))
         seed, conf = merge_instances([Instance(0, 0, m > 0, self.confidence)], valid.shape, self.params)
-        return seed & valid, conf
+        return SeedWindow(seed & valid, conf)
 
 
 @dataclass
@@ -141,12 +151,11 @@ class InstanceDetectorSeeds:
 
     def __call__(self, u0, v0, bgr, valid):
         if not valid.any():
-            z = np.zeros(valid.shape, bool)
-            return z, z.astype(np.float32)
+            return SeedWindow.empty(valid.shape)
         found = self.detector.detect(bgr, valid)
-        inst = [Instance(i.box[0], i.box[1], i.mask, i.confidence) for i in found]
+        inst = [Instance(i.box[0], i.box[1], i.mask, i.confidence, getattr(i, "probability", None)) for i in found]
         seed, conf = merge_instances(inst, valid.shape, self.params)
-        return seed & valid, conf
+        return SeedWindow(seed & valid, conf, probability_map(inst, valid.shape, self.params))
 
     def close(self) -> None:
         close = getattr(self.detector, "close", None)
@@ -158,5 +167,4 @@ class NoSeeds:
     description = "none"
 
     def __call__(self, u0, v0, bgr, valid):
-        z = np.zeros(valid.shape, bool)
-        return z, z.astype(np.float32)
+        return SeedWindow.empty(valid.shape)

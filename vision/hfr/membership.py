@@ -30,6 +30,7 @@ class MembershipParams:
     range_split: float = opt(0.5, min=0.1, max=0.9, help="crack range edge between crack mean (0) and background (1)")
     cv_window_px: int = opt(7, min=3, max=31, help="window of the coefficient of variation")
     cv_ref: float = opt(0.25, min=0.01, max=2.0, help="coefficient of variation giving lambda2 = 1")
+    ridge_sigma_px: float = opt(1.5, min=0.5, max=8.0, help="scale of the dark-ridge (thin crack) detector")
 
 
 @dataclass
@@ -75,6 +76,25 @@ def along_crack_mean(phi: np.ndarray, theta: np.ndarray, params: MembershipParam
     return out
 
 
+def dark_ridge(phi: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """(strength, centreline) of dark lines: the larger Hessian eigenvalue (positive across a dark
+    line) times sigma^2, and the pixels where it is a maximum across the line."""
+    g = cv2.GaussianBlur(phi, (0, 0), sigma_px)
+    dxx = cv2.Sobel(g, cv2.CV_32F, 2, 0, ksize=3)
+    dyy = cv2.Sobel(g, cv2.CV_32F, 0, 2, ksize=3)
+    dxy = cv2.Sobel(g, cv2.CV_32F, 1, 1, ksize=3)
+    root = np.sqrt((dxx - dyy) ** 2 + 4 * dxy ** 2)
+    strength = np.maximum(0.5 * (dxx + dyy + root), 0) * sigma_px ** 2
+    across = 0.5 * np.arctan2(2 * dxy, dxx - dyy)     # eigenvector of the larger eigenvalue
+    dx = np.round(np.cos(across)).astype(np.int32)
+    dy = np.round(np.sin(across)).astype(np.int32)
+    h, w = phi.shape
+    pad = np.pad(strength, 1)
+    yy, xx = np.mgrid[1:h + 1, 1:w + 1]
+    centre = (strength >= pad[yy + dy, xx + dx]) & (strength >= pad[yy - dy, xx - dx]) & (strength > 0)
+    return strength.astype(np.float32), centre
+
+
 def coefficient_of_variation(phi: np.ndarray, window_px: int) -> np.ndarray:
     k = (window_px, window_px)
     m = cv2.blur(phi, k)
@@ -89,6 +109,8 @@ class Membership:
     lambda1: np.ndarray       # weight for the dilation phase
     lambda2: np.ndarray       # weight for the erosion phase
     theta: np.ndarray | None = None   # crack direction (radians), for growth along the crack
+    ridge: np.ndarray | None = None   # dark-line strength (grey levels, scale-normalised)
+    ridge_centre: np.ndarray | None = None   # bool: the ridge's centreline
 
     def p(self, weight: np.ndarray) -> np.ndarray:
         """p_b for a per-pixel weight (lambda1 or lambda2)."""
@@ -114,4 +136,5 @@ def membership(phi: np.ndarray, stats: LocalStats, geo: Geometry,
     lambda2 = np.clip(cv / params.cv_ref, 0.0, 1.0)
     lam = np.where(roi, lam, 0).astype(np.float32)
     psi = np.where(roi, psi, 0).astype(np.float32)
-    return Membership(lam, psi, geo.coherence, lambda2.astype(np.float32), geo.theta)
+    ridge, centre = dark_ridge(phi, params.ridge_sigma_px)
+    return Membership(lam, psi, geo.coherence, lambda2.astype(np.float32), geo.theta, ridge, centre & roi)

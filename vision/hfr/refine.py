@@ -77,6 +77,7 @@ class Analysis:
     membership: object
     box: tuple[int, int, int, int]
     shape: tuple[int, int]
+    probability: np.ndarray | None = None   # the detector's mask probability over box, if known
 
     def full(self, crop: np.ndarray) -> np.ndarray:
         out = np.zeros(self.shape, bool)
@@ -85,8 +86,10 @@ class Analysis:
         return out
 
 
-def analyse(image_bgr: np.ndarray, seed: np.ndarray, cfg: HfrConfig) -> Analysis | None:
-    """Stages 1-3a (seeds, windows, membership); None when there is no seed at all."""
+def analyse(image_bgr: np.ndarray, seed: np.ndarray, cfg: HfrConfig,
+            probability: np.ndarray | None = None) -> Analysis | None:
+    """Stages 1-3a (seeds, windows, membership); None when there is no seed at all.
+    ``probability``: the detector's per-pixel mask probability (same shape), when it has one."""
     phi = grey(image_bgr, cfg.smooth_sigma_px)
     seed = np.asarray(seed)
     if seed.shape[:2] != phi.shape:
@@ -100,29 +103,38 @@ def analyse(image_bgr: np.ndarray, seed: np.ndarray, cfg: HfrConfig) -> Analysis
     box = (max(ys[0] - m, 0), min(ys[-1] + m + 1, h), max(xs[0] - m, 0), min(xs[-1] + m + 1, w))
     y0, y1, x0, x1 = box
     phi, c0 = phi[y0:y1, x0:x1], c0[y0:y1, x0:x1]
+    prob = None
+    if probability is not None:
+        probability = np.asarray(probability, np.float32)
+        if probability.shape != (h, w):
+            raise VisionError(f"mask probability shape {probability.shape} differs from image shape {(h, w)}")
+        prob = probability[y0:y1, x0:x1]
     geo = geometry(phi, cfg.membership)
     landscape = directional_gradient(geo.gx, geo.gy, geo.theta)
     stats = local_statistics(phi, c0, landscape, cfg.windows)
-    return Analysis(c0, landscape, stats.roi, membership(phi, stats, geo, cfg.membership), box, (h, w))
+    return Analysis(c0, landscape, stats.roi, membership(phi, stats, geo, cfg.membership), box, (h, w), prob)
 
 
 def condition(a: Analysis, cfg: HfrConfig, stages: Stages = "full") -> Refined:
     """Stages 3b-4 (dilate, erode with the entropy feedback, watershed) for cfg's k1, k2."""
     F = a.full
+    sure = a.c0 & (a.probability >= cfg.morphology.protect_min) if a.probability is not None else None
     if stages == "erosion":
-        c2, k2 = erode_phase(a.c0, a.membership, cfg.morphology)
+        c2, k2 = erode_phase(a.c0, a.membership, cfg.morphology, sure)
         return Refined(F(c2), F(a.c0), F(a.c0), F(c2), k2)
-    c1 = dilate_phase(a.c0, a.membership, a.roi, cfg.morphology)
+    c1 = dilate_phase(a.c0, a.membership, a.roi, cfg.morphology, a.probability)
     if stages == "dilation":
         return Refined(F(c1), F(a.c0), F(c1), F(c1), cfg.morphology.k2)
-    c2, k2 = erode_phase(c1, a.membership, cfg.morphology)
+    c2, k2 = erode_phase(c1, a.membership, cfg.morphology, sure)
     return Refined(F(flood(c2, c1, a.landscape, cfg.watershed)), F(a.c0), F(c1), F(c2), k2)
 
 
 def refine(image_bgr: np.ndarray, seed: np.ndarray, cfg: HfrConfig | None = None,
-           stages: Stages = "full") -> Refined:
+           stages: Stages = "full", probability: np.ndarray | None = None) -> Refined:
+    """The selected stages on one image; ``probability`` is the detector's mask probability
+    (None: the refinement decides from the image alone, as the method does)."""
     cfg = cfg or HfrConfig()
-    a = analyse(image_bgr, seed, cfg)
+    a = analyse(image_bgr, seed, cfg, probability)
     if a is None:
         c0 = np.asarray(seed)[..., 0] if np.asarray(seed).ndim == 3 else np.asarray(seed)
         empty = np.zeros(c0.shape, bool)

@@ -3,6 +3,9 @@
 Instances are merged by confidence-weighted aggregation: a pixel is a seed when the
 confidence-weighted share of the instances covering it, times their best confidence,
 reaches ``min_confidence`` (0.3, the method's value). Instances below it never seed.
+When the detector gives its mask probability, :func:`probability_map` merges it too (the
+most probable answer at each pixel): the refinement uses it to tell the pixels the detector
+is sure of from those it is not.
 """
 from __future__ import annotations
 
@@ -28,6 +31,7 @@ class Instance:
     y0: int
     mask: np.ndarray          # h x w bool (or probability in [0, 1])
     confidence: float
+    probability: np.ndarray | None = None   # h x w float, the detector's mask probability
 
 
 def merge_instances(instances: Iterable[Instance], shape: tuple[int, int],
@@ -57,6 +61,27 @@ def merge_instances(instances: Iterable[Instance], shape: tuple[int, int],
     conf = share * best
     seed = drop_small(conf >= params.min_confidence, params.min_area_px)
     return seed, np.where(seed, conf, 0).astype(np.float32)
+
+
+def probability_map(instances: Iterable[Instance], shape: tuple[int, int],
+                    params: SeedParams | None = None) -> np.ndarray | None:
+    """Per-pixel mask probability (float32, max over the seeding instances), or None when
+    any of them lacks one (e.g. on-board detections stored as masks only)."""
+    params = params or SeedParams()
+    h, w = shape
+    out = np.zeros((h, w), np.float32)
+    for inst in instances:
+        if float(inst.confidence) < params.min_confidence:
+            continue
+        if inst.probability is None:
+            return None
+        p = np.asarray(inst.probability, np.float32)
+        y0, x0 = max(inst.y0, 0), max(inst.x0, 0)
+        y1, x1 = min(inst.y0 + p.shape[0], h), min(inst.x0 + p.shape[1], w)
+        if y1 > y0 and x1 > x0:
+            sub = out[y0:y1, x0:x1]
+            np.maximum(sub, p[y0 - inst.y0: y1 - inst.y0, x0 - inst.x0: x1 - inst.x0], out=sub)
+    return out
 
 
 def seeds_from_mask(mask: np.ndarray, confidence: float = 1.0,
