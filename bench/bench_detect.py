@@ -88,10 +88,13 @@ def sustained_rate(model_path: Path, photos: list[np.ndarray], strip_width_px: i
         worker.close(timeout_s=600)
         total_s = time.perf_counter() - t_start
         counts = dict(worker.counts)
+        from vision.detect_worker import DETECTIONS_FILE
+        n_bytes = (Path(tmp) / DETECTIONS_FILE).stat().st_size
     return {"distance_m": distance_m, "strip_px": [strip_width_px, stretch_px], "drive_s": round(drive_s, 2),
             "busy_s": round(counts["busy_s"], 2), "busy_per_drive_s": round(counts["busy_s"] / drive_s, 3),
             "lag_after_stop_s": round(total_s - drive_s, 2), "stretches": counts["stretches"],
-            "dropped": counts["dropped"], "instances": counts["instances"]}
+            "dropped": counts["dropped"], "instances": counts["instances"],
+            "detections_kb_per_m": round(n_bytes / 1024 / distance_m, 1)}
 
 
 def crack_free_alarms(photos: list[np.ndarray], masks: list[np.ndarray], segmenters: dict) -> dict:
@@ -145,9 +148,14 @@ def main(argv: list[str] | None = None) -> int:
     blank = np.full((model.input_h, model.input_w, 3), LETTERBOX_FILL, np.uint8)
     t_session = time_per_image(lambda img: model._run(img), [blank], args.repeats * 8)
     t_predict = time_per_image(model.predict, photos, args.repeats)
+    # what the on-board worker runs: predict keeping the mask probability for the bundle
+    soft = YoloSegModel(args.model, threads=1, keep_probability=True)
+    t_soft = time_per_image(soft.predict, photos, args.repeats)
     t_classical = time_per_image(classical_mask, photos, args.repeats)
     out["speed_1core"] = {"input": f"{model.input_w}x{model.input_h}", "session_ms": round(t_session * 1e3, 1),
                           "predict_ms": round(t_predict * 1e3, 1), "classical_ms": round(t_classical * 1e3, 1),
+                          "predict_with_probability_ms": round(t_soft * 1e3, 1),
+                          "probability_over_predict": round(t_soft / t_predict, 3),
                           "predict_over_classical": round(t_predict / t_classical, 1)}
     print(f"one core: session {t_session * 1e3:.1f} ms, predict {t_predict * 1e3:.1f} ms per 480x320 photo, "
           f"classical {t_classical * 1e3:.1f} ms ({t_predict / t_classical:.1f}x)")
