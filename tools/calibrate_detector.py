@@ -30,7 +30,8 @@ import numpy as np
 from drivers.sim.road import remove_crack
 from rover.errors import RoverError
 from tools.calibrate_hfr import training_stems
-from tools.eval import Counts, within_px
+from tools.eval import Counts
+from vision.metrics import within_px
 from vision.detector_calibration import DecodeSettings, file_sha256, fit_platt, save_decode_settings
 from vision.tiling import MIN_CONFIDENCE, TiledDetector
 from vision.yolo_seg import YoloSegModel, instances_to_mask

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from rover.errors import RoverError, VisionError
+from vision.metrics import within_px
 
 Segmenter = Callable[[np.ndarray], np.ndarray]
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -114,14 +115,6 @@ class Counts:
 
 def _f1(p: float, r: float) -> float:
     return 2 * p * r / (p + r) if p + r > 0 else 0.0
-
-
-def within_px(mask: np.ndarray, radius_px: float) -> np.ndarray:
-    """Pixels within radius_px (Euclidean) of any True pixel of mask."""
-    if not mask.any():
-        return np.zeros_like(mask)
-    dist = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    return dist <= radius_px
 
 
 def pair_files(images_dir: Path, masks_dir: Path) -> list[tuple[Path, Path]]:

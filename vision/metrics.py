@@ -68,20 +68,22 @@ class PixelCounts:
         return {"precision": self.precision, "recall": self.recall, "f1": self.f1, "iou": self.iou}
 
 
-def _near(mask: np.ndarray, tol_px: int) -> np.ndarray:
-    if tol_px <= 0:
+def within_px(mask: np.ndarray, radius_px: float) -> np.ndarray:
+    """Pixels within ``radius_px`` (Euclidean) of any True pixel of the bool ``mask``."""
+    if radius_px <= 0:
         return mask
-    # Euclidean tolerance: a pixel within tol_px of a mask pixel.
+    if not mask.any():
+        return np.zeros_like(mask)
     dist = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    return dist <= tol_px + 1e-6
+    return dist <= radius_px + 1e-6
 
 
 def pixel_counts(pred: np.ndarray, truth: np.ndarray, tol_px: int = 0) -> PixelCounts:
     p, t = as_bool(pred), as_bool(truth)
     if p.shape != t.shape:
         raise ValueError(f"prediction shape {p.shape} differs from truth shape {t.shape}")
-    return PixelCounts(int((p & _near(t, tol_px)).sum()), int(p.sum()),
-                       int((t & _near(p, tol_px)).sum()), int(t.sum()))
+    return PixelCounts(int((p & within_px(t, tol_px)).sum()), int(p.sum()),
+                       int((t & within_px(p, tol_px)).sum()), int(t.sum()))
 
 
 def pixel_scores(pred: np.ndarray, truth: np.ndarray, tol_px: int = 0) -> dict[str, float]:
