@@ -51,6 +51,7 @@ def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg, yolo_confidenc
         print(f"(no classical detector: hfr-only skipped: {e})", file=sys.stderr)
     names = ["yolo", *STAGES, "yolo+hfr (masks only)"] + (["hfr-only"] if classical else [])
     counts = {n: [M.PixelCounts(), M.PixelCounts(), [], {}] for n in names}
+    per_image = {n: [] for n in names}        # exact counts per photo, for the paired bootstrap
     yolo = None
     if seeds != "yolo":
         try:   # YOLO inference is timed on the same images even when it does not seed
@@ -86,7 +87,8 @@ def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg, yolo_confidenc
             preds["hfr-only"] = condition(ca, cfg, "full").mask if ca is not None else np.zeros_like(truth)
         for n, p in preds.items():
             c = counts[n]
-            c[0] += M.pixel_counts(p, truth)
+            per_image[n].append(M.pixel_counts(p, truth))
+            c[0] += per_image[n][-1]
             c[1] += M.pixel_counts(p, truth, 2)
             c[2].append(M.cl_dice(p, truth))
             st = M.detection_state(p, truth)
@@ -102,7 +104,30 @@ def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg, yolo_confidenc
              "yolo_ms_per_mp": round(1000 * t_yolo / mpix, 1) if t_yolo else None,
              "hfr_ms_per_mp": round(1000 * t_refine / mpix, 1),
              "hfr_over_yolo": round(t_refine / t_yolo, 3) if t_yolo else None}
-    return {"variants": rows, "speed": speed}
+    return {"variants": rows, "speed": speed,
+            "yolo+hfr_minus_yolo": paired_bootstrap(per_image["yolo+hfr"], per_image["yolo"])}
+
+
+def paired_bootstrap(a: list, b: list, rounds: int = 2000, seed: int = 0) -> dict:
+    """Pooled exact F1 and IoU of variant a minus variant b, and their 95 % intervals when the
+    photos are resampled with replacement (the same photos for both: a paired bootstrap)."""
+    def pooled(counts, idx):
+        tot = M.PixelCounts()
+        for i in idx:
+            tot += counts[i]
+        return tot
+    n = len(a)
+    rng = np.random.default_rng(seed)
+    d_f1, d_iou = [], []
+    for _ in range(rounds):
+        idx = rng.integers(0, n, n)
+        pa, pb = pooled(a, idx), pooled(b, idx)
+        d_f1.append(pa.f1 - pb.f1)
+        d_iou.append(pa.iou - pb.iou)
+    full_a, full_b = pooled(a, range(n)), pooled(b, range(n))
+    q = lambda v: [round(float(x), 4) for x in np.quantile(v, [0.025, 0.975])]
+    return {"f1": round(full_a.f1 - full_b.f1, 4), "f1_95": q(d_f1), "iou": round(full_a.iou - full_b.iou, 4),
+            "iou_95": q(d_iou), "share_f1_above": round(float(np.mean(np.array(d_f1) > 0)), 3), "photos": n}
 
 
 def sim_run(distance_m: float, variant: str, seed_confidence: float | None = None) -> dict:
@@ -252,6 +277,7 @@ def main(argv=None) -> int:
                   f"{r['precision_tol2']:.3f} | {r['recall_tol2']:.3f} | {r['f1_tol2']:.3f} | {r['iou_tol2']:.3f} | "
                   f"{r['cldice']:.3f} | {r['states']} |")
         print("speed:", res["speed"])
+        print("yolo+hfr - yolo (paired bootstrap over photos):", res["yolo+hfr_minus_yolo"])
     if a.memory:
         res["memory"] = memory_runs([float(v) for v in a.memory.split(",")])
         for row in res["memory"]:
