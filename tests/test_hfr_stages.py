@@ -235,6 +235,8 @@ def test_erosion_keeps_what_the_detector_is_sure_of():
     assert guarded.sum() == truth.sum() > bare.sum()
     with pytest.raises(VisionError, match="probability shape"):
         refine(img, truth, cfg, probability=prob[:10])
+    with pytest.raises(VisionError, match=r"\[0, 1\]"):
+        refine(img, truth, cfg, probability=prob * 255)
 
 
 def test_probability_map_merges_instances_or_says_unknown():

@@ -108,6 +108,8 @@ def analyse(image_bgr: np.ndarray, seed: np.ndarray, cfg: HfrConfig,
         probability = np.asarray(probability, np.float32)
         if probability.shape != (h, w):
             raise VisionError(f"mask probability shape {probability.shape} differs from image shape {(h, w)}")
+        if probability.size and not (np.nanmin(probability) >= 0 and np.nanmax(probability) <= 1):
+            raise VisionError("mask probability must lie in [0, 1] (a 0-255 image is not a probability)")
         prob = probability[y0:y1, x0:x1]
     geo = geometry(phi, cfg.membership)
     landscape = directional_gradient(geo.gx, geo.gy, geo.theta)
