@@ -76,3 +76,27 @@ def test_hfr_only_runs_on_the_classical_detector():
     img, truth = _pairs()[0]
     pred = make_variant("hfr-only")(img)
     assert pred.shape == truth.shape and M.pixel_scores(pred, truth, 2)["f1"] > 0.3
+
+
+def test_shipped_model_and_calibration_refine_above_the_detector():
+    """The shipped detector's seeds (with its mask probability) and the shipped HFR file: the
+    refinement must not be worse than what it refines, on these held-back photos (rover-eval:
+    yolo 0.666 / 0.499, yolo+hfr 0.680 / 0.516, exact F1 / IoU)."""
+    from tools.eval import yolo_seed_maps
+    seeds = yolo_seed_maps()
+    cache = {}
+    def base(img):
+        if id(img) not in cache:
+            cache[id(img)] = seeds(img)
+        return cache[id(img)]
+    pairs = _pairs()
+    res = {}
+    for name in ("yolo", "yolo+dilation", "yolo+erosion", "yolo+hfr"):
+        fn = (lambda img: base(img)[0]) if name == "yolo" else make_variant(name, base=base)
+        exact = M.PixelCounts()
+        for img, truth in pairs:
+            exact += M.pixel_counts(fn(img), truth)
+        res[name] = exact
+    assert res["yolo+hfr"].f1 > res["yolo"].f1 and res["yolo+hfr"].iou > res["yolo"].iou
+    assert res["yolo+dilation"].recall > res["yolo"].recall + 0.01
+    assert res["yolo+erosion"].precision > res["yolo"].precision + 0.01
