@@ -151,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     # what the on-board worker runs: predict keeping the mask probability for the bundle
     soft = YoloSegModel(args.model, threads=1, keep_probability=True)
     t_soft = time_per_image(soft.predict, photos, args.repeats)
+    soft.close()
     t_classical = time_per_image(classical_mask, photos, args.repeats)
     out["speed_1core"] = {"input": f"{model.input_w}x{model.input_h}", "session_ms": round(t_session * 1e3, 1),
                           "predict_ms": round(t_predict * 1e3, 1), "classical_ms": round(t_classical * 1e3, 1),

@@ -32,17 +32,30 @@ def val_stems(split: Path) -> list[str]:
     return [Path(str(n)).stem for n in d[key]]
 
 
-def yolo_seed_function(confidence: float):
-    """Seeds from the shipped model at another (calibrated) confidence floor than the method's 0.3."""
-    from tools.eval import yolo_seed_maps
-    from vision.refine_variants import split_seeds
-    seg = yolo_seed_maps(confidence=confidence)
-    return lambda img, truth: split_seeds(seg(img))
+def yolo_seed_function(confidence: float, params):
+    """``(img, truth) -> (detector mask, seed mask, probability)`` from the shipped model at the
+    floor ``confidence``: its plain output (the ``yolo`` row) and stage 1 as rover-hfr makes it."""
+    import dataclasses
+    from tools.eval import yolo_detector
+    from vision.hfr.seeds import seeds_from_detections
+    from vision.yolo_seg import instances_to_mask
+    det = yolo_detector(confidence=confidence, keep_probability=True)
+    params = dataclasses.replace(params, min_confidence=confidence)
+
+    def seeds(img, truth):
+        found = det.detect(img)
+        sw = seeds_from_detections(found, img.shape[:2], params)
+        return instances_to_mask(found, img.shape[:2]) > 0, sw.mask, sw.probability
+    return seeds
 
 
 def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg, yolo_confidence: float | None = None) -> dict:
     from tools.calibrate_hfr import read_pair, seed_function
-    make_seed = yolo_seed_function(yolo_confidence) if seeds == "yolo" and yolo_confidence else seed_function(seeds)
+    if seeds == "yolo":
+        make_seed = yolo_seed_function(yolo_confidence or cfg.seeds.min_confidence, cfg.seeds)
+    else:
+        plain = seed_function(seeds)
+        make_seed = lambda img, truth: (lambda s, p: (s, s, p))(*plain(img, truth))
     classical = None
     try:
         from vision.refine_variants import base_detector
@@ -65,7 +78,7 @@ def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg, yolo_confidenc
         img, truth = read_pair(data, stem)
         mpix += img.shape[0] * img.shape[1] / 1e6
         t0 = time.perf_counter()
-        seed, prob = make_seed(img, truth)
+        detected, seed, prob = make_seed(img, truth)
         t_seed += time.perf_counter() - t0
         if yolo is not None:
             t0 = time.perf_counter()
@@ -75,10 +88,10 @@ def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg, yolo_confidenc
         a = analyse(img, seed, cfg, prob)
         full = condition(a, cfg, "full").mask if a is not None else np.zeros_like(truth)
         t_refine += time.perf_counter() - t0
-        preds = {"yolo": seed, "yolo+hfr": full}
+        preds = {"yolo": detected, "yolo+hfr": full}
         for n in ("yolo+dilation", "yolo+erosion"):
             preds[n] = condition(a, cfg, STAGES[n]).mask if a is not None else np.zeros_like(truth)
-        # the on-board detections carry masks only, not the model's mask probability
+        # bundles recorded before the on-board worker stored the probability: masks only
         am = analyse(img, seed, cfg) if prob is not None else a
         preds["yolo+hfr (masks only)"] = condition(am, cfg, "full").mask if am is not None else np.zeros_like(truth)
         if classical:

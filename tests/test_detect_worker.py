@@ -186,3 +186,12 @@ def test_a_failure_on_the_last_stretch_is_raised_at_close(tmp_path):
     worker.on_stretch(stretch(0, img, u0=0))
     with pytest.raises(VisionError, match="boom"):
         worker.close()
+
+
+def test_rle_decode_refuses_hostile_counts():
+    with pytest.raises(ValueError, match="covers"):
+        rle_decode([10 ** 13], (4, 4))                  # refused before allocating anything
+    with pytest.raises(ValueError, match="integers"):
+        rle_decode([1.9, 3.2], (1, 5))
+    with pytest.raises(ValueError, match="integers"):
+        rle_decode([-1, 17], (4, 4))

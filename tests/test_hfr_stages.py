@@ -237,6 +237,12 @@ def test_erosion_keeps_what_the_detector_is_sure_of():
         refine(img, truth, cfg, probability=prob[:10])
     with pytest.raises(VisionError, match=r"\[0, 1\]"):
         refine(img, truth, cfg, probability=prob * 255)
+    bad = prob.copy()
+    bad[5, 5] = np.nan
+    with pytest.raises(VisionError, match="NaN"):
+        refine(img, truth, cfg, probability=bad)
+    with pytest.raises(VisionError, match="probability shape"):       # even with nothing to refine
+        refine(img, np.zeros_like(truth), cfg, probability=prob[:10])
 
 
 def test_probability_map_merges_instances_or_says_unknown():
@@ -246,5 +252,10 @@ def test_probability_map_merges_instances_or_says_unknown():
     p = probability_map([a, b], (8, 8))
     assert p[0, 0] == pytest.approx(0.6) and p[3, 3] == pytest.approx(0.95) and p[7, 7] == 0
     low = Instance(0, 0, np.ones((8, 8), bool), 0.1)                 # below the floor: ignored
-    assert probability_map([a, b, low], (8, 8)) is not None
-    assert probability_map([a, Instance(0, 0, np.ones((2, 2), bool), 0.9)], (8, 8)) is None
+    assert (probability_map([a, b, low], (8, 8)) == p).all()
+    # an instance stored without one counts as sure of its mask, beside those with one...
+    bare = Instance(6, 0, np.ones((2, 2), bool), 0.9)
+    q = probability_map([a, bare], (8, 8))
+    assert q[0, 6] == 1 and q[0, 0] == pytest.approx(0.6) and q[7, 7] == 0
+    # ...and when none has one, the probability is unknown
+    assert probability_map([bare, Instance(0, 0, np.ones((2, 2), bool), 0.9)], (8, 8)) is None

@@ -202,14 +202,30 @@ def test_stored_mask_probability_reaches_the_refinement(tmp_path):
         m = rle_decode(d["mask"]["counts"], tuple(d["mask"]["size"]))
         d["probability"] = probability_encode(np.where(m, 0.99, 0.6).astype(np.float32))
         out.append(json.dumps(d))
+    with_prob = "\n".join(out) + "\n"
     torn = dict(lines[0], probability={"format": "png-u8", "size": [1, 1], "data": "not base64!"})
-    (b / "detections.jsonl").write_text("\n".join(out + [json.dumps(torn)]) + "\n")
+    (b / "detections.jsonl").write_text(with_prob + json.dumps(torn) + "\n")
     src = DetectionSeeds.load(b / "detections.jsonl")
-    assert len(src) == len(lines) and src.skipped_lines == 1       # the corrupt one only
-    x0, y0, x1, y1 = lines[0]["bbox_px"]
+    # the corrupt probability loses only itself: its mask is kept
+    assert len(src) == len(lines) + 1 and src.skipped_lines == 0 and src.bad_probability_lines == 1
+    x0, y0, x1, y1 = lines[-1]["bbox_px"]           # away from the torn duplicate of lines[0]
     h, w = y1 - y0 + 20, x1 - x0 + 20
     seed, conf, prob = src(x0 - 10, y0 - 10, np.zeros((h, w, 3), np.uint8), np.ones((h, w), bool))
     assert prob is not None and seed.any()
     assert np.allclose(prob[seed], 0.99, atol=0.005) and (prob[~seed] <= 0.6 + 0.005).all()
     res = H.run_hfr(b, OPTS, say=lambda m: None)
-    assert len(res.cracks) == 1 and any("1 unreadable line(s)" in n for n in res.notes)
+    assert len(res.cracks) == 1 and any("unreadable mask probability" in n for n in res.notes)
+    # rover-hfr refines with it: an erosion that would prune nearly everything keeps what the
+    # detector is sure of (p 0.99 >= protect_min) only when the probability reaches refine()
+    from vision.hfr.refine import load_hfr_config
+    harsh = load_hfr_config()
+    harsh.morphology.k1, harsh.morphology.k2 = 0.9, 0.99
+    def refined_px():
+        H.run_hfr(b, OPTS, harsh, say=lambda m: None)
+        return sum(int((cv2.imread(str(p), 0) > 0).sum()) for p in (b / "hfr" / "tiles").glob("*.png"))
+    (b / "detections.jsonl").write_text(with_prob)
+    guarded = refined_px()
+    (b / "detections.jsonl").write_text("\n".join(json.dumps({k: v for k, v in d.items() if k != "probability"})
+                                                 for d in lines) + "\n")
+    bare = refined_px()
+    assert guarded > 2 * bare

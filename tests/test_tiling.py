@@ -85,3 +85,22 @@ def test_invalid_regions_are_skipped(model):
     valid[:, :480] = True
     seen = TiledDetector(model, min_confidence=0.3).detect_seen(wide, valid)
     assert all(s.window[0] < 480 for s in seen)
+
+
+def test_merged_probability_is_the_members_highest():
+    a = _line_instance(100, 480, 50, 0.8)
+    b = _line_instance(360, 700, 50, 0.6)
+    a.probability = np.where(a.mask, 0.99, 0.6).astype(np.float32)
+    b.probability = np.where(b.mask, 0.98, 0.7).astype(np.float32)
+    merged = merge_instances([Seen(a, (0, 0, 480, 480)), Seen(b, (360, 0, 840, 480))])
+    assert len(merged) == 1
+    m = merged[0]
+    assert m.probability.shape == m.mask.shape
+    x0, y0 = m.box[:2]
+    row = 50 - y0
+    assert m.probability[row, 100 - x0] == pytest.approx(0.99)     # only a
+    assert m.probability[row, 600 - x0] == pytest.approx(0.98)     # only b
+    assert m.probability[row, 400 - x0] == pytest.approx(0.99)     # both: the higher
+    b.probability = None                                          # one member without: unknown
+    merged = merge_instances([Seen(a, (0, 0, 480, 480)), Seen(b, (360, 0, 840, 480))])
+    assert merged[0].probability is None

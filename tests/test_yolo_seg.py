@@ -103,3 +103,20 @@ def test_bad_image_is_vision_error(model):
         model.predict(np.zeros((32, 32), np.uint8))
     with pytest.raises(VisionError):
         model.predict(np.zeros((32, 32, 3), np.float32))
+
+
+def test_kept_probability_agrees_with_the_mask(model):
+    img = cv2.imread(str(DATA / "images" / "013.jpg"))
+    plain = model.predict(img)
+    assert all(i.probability is None for i in plain)
+    with YoloSegModel(MODEL, confidence=LOW_CONF, keep_probability=True) as soft:
+        kept = soft.predict(img)
+    assert len(kept) == len(plain) > 0
+    t = soft.mask_threshold
+    for a, b in zip(plain, kept):
+        assert a.box == b.box and (a.mask == b.mask).all()
+        p = b.probability
+        assert p.shape == b.mask.shape and p.dtype == np.float32 and 0 <= p.min() and p.max() <= 1
+        # the mask is the probability above the model's threshold (the logit comparison rounds)
+        assert ((p > t + 1e-4) <= b.mask).all() and ((p < t - 1e-4) <= ~b.mask).all()
+        assert (p[~b.mask] > 0.5).any()                      # the unsure band the refinement uses

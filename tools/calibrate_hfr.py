@@ -76,26 +76,42 @@ def coarse_truth_seed(img: np.ndarray, truth: np.ndarray, rng: np.random.Generat
     return seed
 
 
-def seed_function(kind: str):
-    """``(img, truth) -> (bool seed, mask probability or None)`` for the named seeds."""
+def seed_function(kind: str, params=None):
+    """``(img, truth) -> (bool seed, mask probability or None)`` for the named seeds (``params``:
+    stage 1's SeedParams, default the shipped file's)."""
     if kind == "coarse-truth":
         rng = np.random.default_rng(0)
         return lambda img, truth: (coarse_truth_seed(img, truth, rng), None)
     from vision.refine_variants import seed_detector, split_seeds
-    det = seed_detector(kind)
+    det = seed_detector(kind, params)
     return lambda img, truth: split_seeds(det(img))
 
 
 def calibrate(data: Path, stems: list[str], seeds: str, base: HfrConfig,
               k1_grid: list[float], k2_grid: list[float], log=print,
               entropy_grid: list[float] | None = None, ridge_grid: list[float] | None = None,
-              protect_grid: list[float] | None = None) -> tuple[HfrConfig, dict]:
-    """The best (k1, k2, max_entropy_bits, ridge_min, protect_min) of the grid on ``stems``;
-    a grid left None is the base file's value alone."""
-    make_seed = seed_function(seeds)
+              protect_grid: list[float] | None = None, seed_area_grid: list[int] | None = None
+              ) -> tuple[HfrConfig, dict]:
+    """The best (seeds.min_area_px, k1, k2, max_entropy_bits, ridge_min, protect_min) of the grid
+    on ``stems``; a grid left None is the base file's value alone. The images are read and the
+    detector run once; stages 1-3a once per seed area."""
+    pairs = [read_pair(data, stem) for stem in stems]
+    best_cfg, best_info, best_score = None, None, -1.0
+    for area in (seed_area_grid or [base.seeds.min_area_px]):
+        b = dataclasses.replace(base, seeds=dataclasses.replace(base.seeds, min_area_px=int(area)))
+        cfg, info = _calibrate_conditioning(pairs, seeds, b, k1_grid, k2_grid, log, entropy_grid,
+                                            ridge_grid, protect_grid)
+        log(f"seeds.min_area_px {area}: best objective {info['objective']}")
+        if info["objective"] > best_score:
+            best_cfg, best_info, best_score = cfg, info, info["objective"]
+    return best_cfg, best_info
+
+
+def _calibrate_conditioning(pairs, seeds: str, base: HfrConfig, k1_grid, k2_grid, log, entropy_grid,
+                            ridge_grid, protect_grid) -> tuple[HfrConfig, dict]:
+    make_seed = seed_function(seeds, base.seeds)
     prepared = []
-    for stem in stems:
-        img, truth = read_pair(data, stem)
+    for img, truth in pairs:
         seed, prob = make_seed(img, truth)
         prepared.append((analyse(img, seed, base, prob), truth))
     mb = base.morphology
@@ -147,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--k2", default="0.45,0.55,0.65,0.75,0.85")
     ap.add_argument("--max-entropy", default=None,
                     help="grid of the entropy feedback's max_entropy_bits (default: the base file's value)")
+    ap.add_argument("--seed-min-area", default=None, help="grid of seeds.min_area_px (default: the base file's)")
     ap.add_argument("--ridge-min", default=None, help="grid of morphology.ridge_min (default: the base file's)")
     ap.add_argument("--protect-min", default=None, help="grid of morphology.protect_min (default: the base file's)")
     ap.add_argument("--base", type=Path, default=None, help="other parameters (default: the shipped file)")
@@ -159,11 +176,13 @@ def main(argv: list[str] | None = None) -> int:
         best, scores = calibrate(a.data, stems, a.seeds, base, _floats(a.k1), _floats(a.k2),
                                  entropy_grid=_floats(a.max_entropy) if a.max_entropy else None,
                                  ridge_grid=_floats(a.ridge_min) if a.ridge_min else None,
-                                 protect_grid=_floats(a.protect_min) if a.protect_min else None)
+                                 protect_grid=_floats(a.protect_min) if a.protect_min else None,
+                                 seed_area_grid=[int(v) for v in _floats(a.seed_min_area)] if a.seed_min_area else None)
         info = {"date": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"), "data": str(a.data),
                 "split": str(a.split), "training_images": len(stems), "seeds": a.seeds,
                 "grid_k1": a.k1, "grid_k2": a.k2,
                 "grid_max_entropy_bits": a.max_entropy or base.morphology.max_entropy_bits,
+                "grid_seed_min_area_px": a.seed_min_area or base.seeds.min_area_px,
                 "grid_ridge_min": a.ridge_min or base.morphology.ridge_min,
                 "grid_protect_min": a.protect_min or base.morphology.protect_min, "objective": "mean of exact F1 and 2-px F1, pooled",
                 **{f"train_{k}": v for k, v in scores.items()}, "seconds": round(time.perf_counter() - t0, 1)}
@@ -172,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"calibrate_hfr: error: {e}", file=sys.stderr)
         return 1
     m = best.morphology
-    print(f"calibrate_hfr: k1 {m.k1} k2 {m.k2} max_entropy_bits {m.max_entropy_bits} ridge_min {m.ridge_min} "
+    print(f"calibrate_hfr: seeds.min_area_px {best.seeds.min_area_px} k1 {m.k1} k2 {m.k2} max_entropy_bits {m.max_entropy_bits} ridge_min {m.ridge_min} "
           f"protect_min {m.protect_min} {scores} -> {a.out}")
     return 0
 

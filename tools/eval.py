@@ -31,29 +31,30 @@ TOLERANCE_PX = 2.0
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "crack-yolov8n-seg.onnx"
 
 
-def yolo_segmenter(model_path: Path = DEFAULT_MODEL, confidence: float = 0.3) -> Segmenter:
-    """A model file as a segmenter: its decode settings, the floor ``confidence``, tiling, one thread."""
+def yolo_detector(model_path: Path = DEFAULT_MODEL, confidence: float = 0.3, keep_probability: bool = False):
+    """A model file as a tiled detector: its decode settings, the floor ``confidence``, one thread."""
     from vision.tiling import TiledDetector
-    from vision.yolo_seg import YoloSegModel, instances_to_mask
-    detector = TiledDetector(YoloSegModel(model_path, confidence=confidence, threads=1), min_confidence=confidence)
+    from vision.yolo_seg import YoloSegModel
+    model = YoloSegModel(model_path, confidence=confidence, threads=1, keep_probability=keep_probability)
+    return TiledDetector(model, min_confidence=confidence)
+
+
+def yolo_segmenter(model_path: Path = DEFAULT_MODEL, confidence: float = 0.3) -> Segmenter:
+    """A model file as a segmenter (the union of its instance masks)."""
+    from vision.yolo_seg import instances_to_mask
+    detector = yolo_detector(model_path, confidence)
     return lambda img: instances_to_mask(detector.detect(img), img.shape[:2])
 
 
-def yolo_seed_maps(model_path: Path = DEFAULT_MODEL, confidence: float = 0.3
-                   ) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
-    """Like :func:`yolo_segmenter`, returning (0/255 mask, float32 mask probability): HFR seeds."""
-    from vision.hfr.seeds import Instance, probability_map
-    from vision.tiling import TiledDetector
-    from vision.yolo_seg import YoloSegModel, instances_to_mask
-    detector = TiledDetector(YoloSegModel(model_path, confidence=confidence, threads=1, keep_probability=True),
-                             min_confidence=confidence)
-
-    def seeds(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        found = detector.detect(img)
-        prob = probability_map([Instance(i.box[0], i.box[1], i.mask, i.confidence, i.probability) for i in found],
-                               img.shape[:2])
-        return instances_to_mask(found, img.shape[:2]), prob
-    return seeds
+def yolo_seed_maps(model_path: Path = DEFAULT_MODEL, params=None):
+    """A model file as HFR seeds: ``img -> SeedWindow``, stage 1 exactly as rover-hfr does it
+    (``params``: vision.hfr.seeds.SeedParams, default the shipped HFR file's), with the model's
+    mask probability; the detector's floor is ``params.min_confidence``."""
+    from vision.hfr.refine import load_hfr_config
+    from vision.hfr.seeds import seeds_from_detections
+    params = params or load_hfr_config().seeds
+    detector = yolo_detector(model_path, params.min_confidence, keep_probability=True)
+    return lambda img: seeds_from_detections(detector.detect(img), img.shape[:2], params)
 
 
 def _yolo_factory() -> Segmenter:

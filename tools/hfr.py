@@ -87,6 +87,9 @@ def _seed_source(bundle: Path, variant: str, cfg: HfrConfig, say, notes: list[st
         src = DetectionSeeds.load(det_path, cfg.seeds)
         if src.skipped_lines:
             notes.append(f"{det_path}: {src.skipped_lines} unreadable line(s) skipped")
+        if src.bad_probability_lines:
+            notes.append(f"{det_path}: {src.bad_probability_lines} line(s) with an unreadable mask probability "
+                         f"(their masks are used, refined without it)")
         if len(src):
             return src
         notes.append(f"{det_path}: no detections in the file; detecting afresh")
@@ -94,13 +97,9 @@ def _seed_source(bundle: Path, variant: str, cfg: HfrConfig, say, notes: list[st
         notes.append(f"{det_path}: missing; detecting afresh on the strip")
     try:
         if detector is None and seed_name == "yolo":
-            from tools.eval import DEFAULT_MODEL
-            from vision.tiling import TiledDetector
-            from vision.yolo_seg import YoloSegModel
-            model = YoloSegModel(DEFAULT_MODEL, confidence=cfg.seeds.min_confidence, threads=1,
-                                 keep_probability=True)
-            return InstanceDetectorSeeds(TiledDetector(model), f"yolo ({DEFAULT_MODEL.name}) run afresh by rover-hfr",
-                                         cfg.seeds)
+            from tools.eval import DEFAULT_MODEL, yolo_detector
+            return InstanceDetectorSeeds(yolo_detector(DEFAULT_MODEL, cfg.seeds.min_confidence, keep_probability=True),
+                                         f"yolo ({DEFAULT_MODEL.name}) run afresh by rover-hfr", cfg.seeds)
         if detector is not None:
             fn = detector(seed_name)
         else:

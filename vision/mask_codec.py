@@ -26,14 +26,15 @@ def rle_encode(mask: np.ndarray) -> list[int]:
 
 def rle_decode(counts: list[int], shape: tuple[int, int]) -> np.ndarray:
     """Inverse of :func:`rle_encode`; ValueError when the runs do not cover ``shape``."""
-    c = np.asarray(counts, np.int64)
-    if c.ndim != 1 or (c < 0).any():
+    if not isinstance(counts, (list, tuple)) or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0
+                                                         for v in counts):
         raise ValueError("RLE counts must be a list of non-negative integers")
-    values = np.arange(c.size) % 2 == 1
-    flat = np.repeat(values, c)
-    if flat.size != shape[0] * shape[1]:
-        raise ValueError(f"RLE covers {flat.size} pixels, shape {shape} has {shape[0] * shape[1]}")
-    return flat.reshape(shape)
+    total = sum(counts)
+    # checked before expanding: a torn or hostile line must not allocate without bound
+    if total != shape[0] * shape[1]:
+        raise ValueError(f"RLE covers {total} pixels, shape {shape} has {shape[0] * shape[1]}")
+    values = np.arange(len(counts)) % 2 == 1
+    return np.repeat(values, np.asarray(counts, np.int64)).reshape(shape)
 
 
 def probability_encode(prob: np.ndarray) -> dict:
@@ -59,6 +60,6 @@ def probability_decode(rec: dict, shape: tuple[int, int]) -> np.ndarray:
     q = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED)
     if q is None or q.ndim != 2 or q.dtype != np.uint8:
         raise ValueError("probability data is not an 8-bit grey PNG")
-    if q.shape != tuple(shape):
-        raise ValueError(f"probability is {q.shape}, the box is {tuple(shape)}")
+    if q.shape != tuple(shape) or list(rec.get("size", q.shape)) != list(q.shape):
+        raise ValueError(f"probability is {q.shape} (record says {rec.get('size')}), the box is {tuple(shape)}")
     return q.astype(np.float32) / 255.0

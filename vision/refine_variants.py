@@ -20,9 +20,10 @@ from typing import Callable
 import numpy as np
 
 from vision.hfr.refine import HfrConfig, Stages, load_hfr_config, refine
+from vision.hfr.seeds import SeedParams, SeedWindow
 
 MaskFn = Callable[[np.ndarray], np.ndarray]
-SeedFn = Callable[[np.ndarray], "np.ndarray | tuple[np.ndarray, np.ndarray | None]"]
+SeedFn = Callable[[np.ndarray], "np.ndarray | SeedWindow | tuple[np.ndarray, np.ndarray | None]"]
 
 # variant -> (seed detector, HFR stages or None)
 VARIANT_PLAN: dict[str, tuple[str, Stages | None]] = {
@@ -41,16 +42,20 @@ def base_detector(name: str) -> MaskFn:
     return made
 
 
-def seed_detector(name: str) -> SeedFn:
-    """Seeds for the refinement: YOLO with its mask probability, any other detector's mask."""
+def seed_detector(name: str, params: SeedParams | None = None) -> SeedFn:
+    """Seeds for the refinement: YOLO as stage 1 merges it with ``params`` (with its mask
+    probability), any other detector's mask."""
     if name == "yolo":
         from tools.eval import yolo_seed_maps
-        return yolo_seed_maps()
+        return yolo_seed_maps(params=params)
     return base_detector(name)
 
 
 def split_seeds(out) -> tuple[np.ndarray, np.ndarray | None]:
-    """(bool seed mask, probability or None) from what a seed detector returned."""
+    """(bool seed mask, probability or None) from what a seed detector returned: a SeedWindow,
+    a (mask, probability) pair or a plain mask."""
+    if isinstance(out, SeedWindow):
+        return np.asarray(out.mask) > 0, out.probability
     if isinstance(out, tuple):
         mask, prob = out
         return np.asarray(mask) > 0, prob
@@ -75,7 +80,8 @@ def make_variant(name: str, cfg: HfrConfig | None = None, base: SeedFn | None = 
     if name not in VARIANT_PLAN:
         raise KeyError(f"unknown refinement variant {name!r} (known: {', '.join(VARIANT_PLAN)})")
     seed_name, stages = VARIANT_PLAN[name]
-    return RefinedVariant(base or seed_detector(seed_name), stages, cfg)
+    cfg = cfg or load_hfr_config()
+    return RefinedVariant(base or seed_detector(seed_name, cfg.seeds), stages, cfg)
 
 
 def factories() -> dict[str, Callable[[], MaskFn]]:

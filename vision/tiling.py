@@ -97,7 +97,7 @@ def _aggregate(members: list[Seen]) -> Instance | None:
     seen_weight = np.zeros_like(votes)
     prob = None
     if all(m.instance.probability is not None for m in members):
-        # the group's mask probability: the most confident member's answer at each pixel
+        # the group's mask probability: the highest any member gives each pixel
         prob = np.zeros_like(votes)
         for m in members:
             ix0, iy0, ix1, iy1 = m.instance.box

@@ -10,25 +10,16 @@ import bisect
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, NamedTuple, Protocol
+from typing import Callable, Protocol
 
 import cv2
 import numpy as np
 
 from rover.errors import BundleError
-from vision.hfr.seeds import Instance, SeedParams, merge_instances, probability_map
+from vision.hfr.seeds import Instance, SeedParams, SeedWindow, merge_instances, probability_map, seeds_from_detections
 from vision.mask_codec import probability_decode, rle_decode
 
-
-class SeedWindow(NamedTuple):
-    mask: np.ndarray                      # bool, C0
-    confidence: np.ndarray                # float32, per-pixel seed confidence
-    probability: np.ndarray | None = None  # float32, the detector's mask probability, if known
-
-    @classmethod
-    def empty(cls, shape: tuple[int, int]) -> "SeedWindow":
-        z = np.zeros(shape, bool)
-        return cls(z, z.astype(np.float32), None)
+__all__ = ["SeedWindow", "SeedSource", "DetectionSeeds", "DetectorSeeds", "InstanceDetectorSeeds", "NoSeeds"]
 
 
 class SeedSource(Protocol):
@@ -73,6 +64,7 @@ class DetectionSeeds:
     instances: list[StripInstance]
     params: SeedParams = field(default_factory=SeedParams)
     skipped_lines: int = 0
+    bad_probability_lines: int = 0     # lines whose mask was kept but whose probability was unreadable
     description: str = "on-board detections"
 
     @classmethod
@@ -82,7 +74,7 @@ class DetectionSeeds:
             lines = p.read_text(errors="replace").splitlines()
         except OSError as e:
             raise BundleError(f"{p}: unreadable: {e}") from e
-        out, skipped = [], 0
+        out, skipped, bad_prob = [], 0, 0
         for line in lines:
             if not line.strip():
                 continue
@@ -95,14 +87,19 @@ class DetectionSeeds:
                 if len(bbox) != 4 or bbox[2] <= bbox[0] or bbox[3] <= bbox[1]:
                     raise ValueError(f"bad bbox {b!r}")
                 conf = float(rec.get("confidence", rec.get("conf", rec.get("score", 1.0))))
-                prob = None
-                if "probability" in rec:
-                    prob = probability_decode(rec["probability"], (bbox[3] - bbox[1], bbox[2] - bbox[0]))
-                out.append(StripInstance(bbox, _decode_mask(rec, bbox), conf, prob))
+                mask = _decode_mask(rec, bbox)
             except (ValueError, KeyError, TypeError, IndexError, json.JSONDecodeError):
                 skipped += 1          # a torn or foreign line must not sink the whole run
+                continue
+            prob = None
+            if "probability" in rec:
+                try:
+                    prob = probability_decode(rec["probability"], mask.shape)
+                except ValueError:
+                    bad_prob += 1     # the mask is good: keep it, refined without the probability
+            out.append(StripInstance(bbox, mask, conf, prob))
         out.sort(key=lambda i: i.bbox[0])
-        return cls(out, params or SeedParams(), skipped)
+        return cls(out, params or SeedParams(), skipped, bad_prob)
 
     def __len__(self) -> int:
         return len(self.instances)
@@ -152,10 +149,8 @@ class InstanceDetectorSeeds:
     def __call__(self, u0, v0, bgr, valid):
         if not valid.any():
             return SeedWindow.empty(valid.shape)
-        found = self.detector.detect(bgr, valid)
-        inst = [Instance(i.box[0], i.box[1], i.mask, i.confidence, getattr(i, "probability", None)) for i in found]
-        seed, conf = merge_instances(inst, valid.shape, self.params)
-        return SeedWindow(seed & valid, conf, probability_map(inst, valid.shape, self.params))
+        sw = seeds_from_detections(self.detector.detect(bgr, valid), valid.shape, self.params)
+        return SeedWindow(sw.mask & valid, sw.confidence, sw.probability)
 
     def close(self) -> None:
         close = getattr(self.detector, "close", None)

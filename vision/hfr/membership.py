@@ -78,7 +78,9 @@ def along_crack_mean(phi: np.ndarray, theta: np.ndarray, params: MembershipParam
 
 def dark_ridge(phi: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
     """(strength, centreline) of dark lines: the larger Hessian eigenvalue (positive across a dark
-    line) times sigma^2, and the pixels where it is a maximum across the line."""
+    line) times sigma^2, and the pixels where it is a maximum across the line. The Hessian comes
+    from 3x3 Sobel kernels, whose second derivatives are 4x the true ones: ``ridge_min`` is in
+    those units (grey levels x 4)."""
     g = cv2.GaussianBlur(phi, (0, 0), sigma_px)
     dxx = cv2.Sobel(g, cv2.CV_32F, 2, 0, ksize=3)
     dyy = cv2.Sobel(g, cv2.CV_32F, 0, 2, ksize=3)
@@ -109,7 +111,7 @@ class Membership:
     lambda1: np.ndarray       # weight for the dilation phase
     lambda2: np.ndarray       # weight for the erosion phase
     theta: np.ndarray | None = None   # crack direction (radians), for growth along the crack
-    ridge: np.ndarray | None = None   # dark-line strength (grey levels, scale-normalised)
+    ridge: np.ndarray | None = None   # dark-line strength (scale-normalised Sobel units, see dark_ridge)
     ridge_centre: np.ndarray | None = None   # bool: the ridge's centreline
 
     def p(self, weight: np.ndarray) -> np.ndarray:

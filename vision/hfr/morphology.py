@@ -4,10 +4,12 @@ Dilation phase: C1 grows from the seeds C0, one step at a time, into pixels with
 p_b(lambda1) > k1 (recall). What a step may reach is the ``growth`` mode:
 
 * ``ridge`` (default): the centreline of a dark ridge (membership's ``ridge_centre``) whose
-  strength is at least ``ridge_min``, 8-connected, for up to ``grow_steps`` px, and where the
-  detector gave its mask probability, only where it is at least ``prior_min``. This follows
-  thin branches and faint continuations of a seed one pixel wide, without fattening the crack:
-  on CFD, whose labels are 1-3 px wide, every sideways growth cost more than it won.
+  strength is at least ``ridge_min``, 8-connected, ``grow_steps`` steps (the first may reach
+  2 px: where a branch leaves a crack the Hessian sees the crack), and where the detector gave
+  its mask probability, only where it is at least ``prior_min``. This follows thin branches and
+  faint continuations of a seed one pixel wide (a 4-connected staircase on diagonals; a pixel
+  or two wider where a branch joins), without fattening the crack along its length: on CFD,
+  whose labels are 1-3 px wide, every sideways growth cost more than it won.
 * ``along``: one pixel along the local structure-tensor orientation per step (extends ends,
   bridges gaps, but also walks into aggregate shadows beside a thin crack).
 * ``ring``: the 8-neighbour ring, the plain binary dilation.
@@ -52,7 +54,8 @@ class MorphologyParams:
     grow_steps: int = opt(40, min=0, max=64, help="steps (px) the dilation may add")
     growth: str = opt("ridge", choices=("ridge", "along", "ring"),
                       help="dilation step: along dark-ridge centrelines, along the crack direction, or a full ring")
-    ridge_min: float = opt(24.0, min=0.0, max=1000.0, help="growth: ridge: weakest dark ridge followed, grey levels")
+    ridge_min: float = opt(24.0, min=0.0, max=1000.0,
+                           help="growth: ridge: weakest dark ridge followed (sigma^2 x Sobel second derivative, 4x grey levels per px^2)")
     prior_min: float = opt(0.85, min=0.0, max=1.0, help="growth: ridge: lowest detector mask probability grown into")
     protect_min: float = opt(0.98, min=0.0, max=1.01,
                              help="seed pixels with a detector mask probability at least this survive the erosion (> 1: none)")
@@ -103,7 +106,10 @@ _JUNCTION = np.ones((5, 5), np.uint8)
 def _ridge_grow(seed: np.ndarray, allowed: np.ndarray, steps: int, bridge_ok: np.ndarray) -> np.ndarray:
     """Seed plus the ``allowed`` pixels 8-connected to it within ``steps``. Where a branch leaves
     a crack the Hessian sees the crack, not the branch, so the first step reaches 2 px; the
-    pixels between that have p_b > k1 (``bridge_ok``) are filled in so the branch stays joined."""
+    pixels between that have p_b > k1 (``bridge_ok``) are filled in so the branch stays joined
+    (locally, at a junction, that may widen the crack by a pixel or two)."""
+    if steps <= 0:
+        return seed.copy()
     c = seed | ((cv2.dilate(seed.astype(np.uint8), _JUNCTION) > 0) & allowed)
     for _ in range(steps - 1):
         new = (cv2.dilate(c.astype(np.uint8), _RING) > 0) & allowed & ~c

@@ -95,6 +95,14 @@ def analyse(image_bgr: np.ndarray, seed: np.ndarray, cfg: HfrConfig,
     if seed.shape[:2] != phi.shape:
         raise VisionError(f"seed mask shape {seed.shape[:2]} differs from image shape {phi.shape}")
     c0 = seed.astype(bool) if seed.dtype == bool else seed > 0
+    if probability is not None:
+        probability = np.asarray(probability, np.float32)
+        if probability.shape != phi.shape:
+            raise VisionError(f"mask probability shape {probability.shape} differs from image shape {phi.shape}")
+        if not np.isfinite(probability).all():
+            raise VisionError("mask probability has NaN or infinite values")
+        if probability.size and not (probability.min() >= 0 and probability.max() <= 1):
+            raise VisionError("mask probability must lie in [0, 1] (a 0-255 image is not a probability)")
     if not c0.any():
         return None
     ys, xs = np.nonzero(c0.any(axis=1))[0], np.nonzero(c0.any(axis=0))[0]
@@ -103,14 +111,7 @@ def analyse(image_bgr: np.ndarray, seed: np.ndarray, cfg: HfrConfig,
     box = (max(ys[0] - m, 0), min(ys[-1] + m + 1, h), max(xs[0] - m, 0), min(xs[-1] + m + 1, w))
     y0, y1, x0, x1 = box
     phi, c0 = phi[y0:y1, x0:x1], c0[y0:y1, x0:x1]
-    prob = None
-    if probability is not None:
-        probability = np.asarray(probability, np.float32)
-        if probability.shape != (h, w):
-            raise VisionError(f"mask probability shape {probability.shape} differs from image shape {(h, w)}")
-        if probability.size and not (np.nanmin(probability) >= 0 and np.nanmax(probability) <= 1):
-            raise VisionError("mask probability must lie in [0, 1] (a 0-255 image is not a probability)")
-        prob = probability[y0:y1, x0:x1]
+    prob = None if probability is None else probability[y0:y1, x0:x1]
     geo = geometry(phi, cfg.membership)
     landscape = directional_gradient(geo.gx, geo.gy, geo.theta)
     stats = local_statistics(phi, c0, landscape, cfg.windows)

@@ -10,7 +10,7 @@ is sure of from those it is not.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable
+from typing import Iterable, NamedTuple
 
 import cv2
 import numpy as np
@@ -63,25 +63,51 @@ def merge_instances(instances: Iterable[Instance], shape: tuple[int, int],
     return seed, np.where(seed, conf, 0).astype(np.float32)
 
 
+class SeedWindow(NamedTuple):
+    """Stage 1's result for one image or strip window."""
+    mask: np.ndarray                       # bool, C0
+    confidence: np.ndarray                 # float32, per-pixel seed confidence
+    probability: np.ndarray | None = None  # float32, the detector's mask probability, if known
+
+    @classmethod
+    def empty(cls, shape: tuple[int, int]) -> "SeedWindow":
+        z = np.zeros(shape, bool)
+        return cls(z, z.astype(np.float32), None)
+
+
 def probability_map(instances: Iterable[Instance], shape: tuple[int, int],
                     params: SeedParams | None = None) -> np.ndarray | None:
-    """Per-pixel mask probability (float32, max over the seeding instances), or None when
-    any of them lacks one (e.g. on-board detections stored as masks only)."""
+    """Per-pixel mask probability (float32, max over the seeding instances); None when none of
+    them has one (on-board detections stored as masks only). An instance without one, beside
+    others with it, counts as sure of its mask (1) and of nothing around it (0)."""
     params = params or SeedParams()
     h, w = shape
     out = np.zeros((h, w), np.float32)
+    known = False
     for inst in instances:
         if float(inst.confidence) < params.min_confidence:
             continue
         if inst.probability is None:
-            return None
-        p = np.asarray(inst.probability, np.float32)
+            p = (np.asarray(inst.mask, np.float32) >= 0.5).astype(np.float32)
+        else:
+            known = True
+            p = np.asarray(inst.probability, np.float32)
         y0, x0 = max(inst.y0, 0), max(inst.x0, 0)
         y1, x1 = min(inst.y0 + p.shape[0], h), min(inst.x0 + p.shape[1], w)
         if y1 > y0 and x1 > x0:
             sub = out[y0:y1, x0:x1]
             np.maximum(sub, p[y0 - inst.y0: y1 - inst.y0, x0 - inst.x0: x1 - inst.x0], out=sub)
-    return out
+    return out if known else None
+
+
+def seeds_from_detections(found: Iterable, shape: tuple[int, int], params: SeedParams | None = None) -> SeedWindow:
+    """Stage 1 from detector instances (``box`` x0, y0, x1, y1, ``mask``, ``confidence`` and
+    optionally ``probability``, as vision.yolo_seg gives them): the one conversion used for photos
+    (rover-eval, calibration, benches) and for strips (rover-hfr detecting afresh)."""
+    params = params or SeedParams()
+    inst = [Instance(i.box[0], i.box[1], i.mask, i.confidence, getattr(i, "probability", None)) for i in found]
+    seed, conf = merge_instances(inst, shape, params)
+    return SeedWindow(seed, conf, probability_map(inst, shape, params))
 
 
 def seeds_from_mask(mask: np.ndarray, confidence: float = 1.0,
