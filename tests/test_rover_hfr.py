@@ -229,3 +229,43 @@ def test_stored_mask_probability_reaches_the_refinement(tmp_path):
                                                  for d in lines) + "\n")
     bare = refined_px()
     assert guarded > 2 * bare
+
+
+def test_nothing_is_reported_along_the_no_data_edge(tmp_path):
+    from hfr_synth import crack_truth, road
+    from vision.camera_model import CameraModel
+    from vision.strip_store import RunMapping
+    # a strip whose road ends in no-data 60 px from the top; a crack runs right along that edge
+    # and a true one across the middle
+    b = tmp_path / "run"
+    (b / "frames").mkdir(parents=True)
+    (b / "frames.csv").write_text("index,t_ns,file\n")
+    (b / "speed.csv").write_text("t_ns,speed_mps,distance_m\n0,0.5,0.0\n")
+    CameraModel.default().save(b / "camera.yaml")
+    h, w = 300, 600
+    truth = crack_truth(h, w, 3, amp_px=10.0)
+    along_edge = np.zeros((h, w), bool)
+    along_edge[61:63, 20:580] = True
+    g = road(h, w, 1)
+    g = g - 60 * cv2.GaussianBlur((truth | along_edge).astype(np.float32), (0, 0), 0.6)
+    valid = np.ones((h, w), bool)
+    valid[:60] = False
+    with StripStore.create(b, mm_per_px=1.0, tile_px=256) as store:
+        store.set_mapping(RunMapping.uniform(1.0, 1.0, w))
+        store.write_region(0, 0, cv2.cvtColor(np.clip(g, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR), valid)
+    seeds = lambda name: (lambda bgr: ((cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) < 110) * 255).astype(np.uint8))
+    opts = H.HfrOptions(variant="yolo", progress=False)
+    H.run_hfr(b, opts, say=lambda m: None, detector=seeds)
+    store = StripStore.open(b)
+    T = store.tile_px
+    out = np.zeros((h, w), bool)
+    for tu, tv in store.tile_keys:
+        m = cv2.imread(str(b / "hfr" / "tiles" / f"u{tu:+05d}_v{tv:+05d}.png"), 0) > 0
+        y0, x0 = tv * T, tu * T
+        out[y0:min(y0 + T, h), x0:min(x0 + T, w)] |= m[:min(T, h - y0), :min(T, w - x0)]
+    assert not out[:64].any()                         # the edge line (within 4 mm) is gone
+    assert (out & truth).sum() > 0.5 * truth[64:].sum()   # the real crack is kept
+    opts.edge_mm = 0                                  # switched off, the edge line comes back
+    H.run_hfr(b, opts, say=lambda m: None, detector=seeds)
+    m = cv2.imread(str(b / "hfr" / "tiles" / "u+0000_v+0000.png"), 0) > 0
+    assert m[60:64].any()

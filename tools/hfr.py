@@ -44,6 +44,7 @@ class HfrOptions:
     min_length_mm: float = 30.0
     join_gap_mm: float = 50.0          # aligned fragments this far apart are one crack (0 = off)
     join_angle_deg: float = 35.0
+    edge_mm: float = 4.0               # nothing is reported this close to the strip's no-data edge
 
 
 @dataclass
@@ -176,6 +177,7 @@ def run_hfr(bundle: str | Path, opts: HfrOptions | None = None, cfg: HfrConfig |
                         mask = refine(bgr, seed, cfg, stages, probability=prob).mask & valid
                     else:
                         mask = seed & valid
+                    mask &= _inner(valid, opts.edge_mm / mm)
                     core = (ov, ov + T, ov, ov + T)
                     index.add_tile((tu, tv), wu0, wv0, mask, core, conf)
                     core_mask = mask[ov:ov + T, ov:ov + T]
@@ -212,6 +214,18 @@ def run_hfr(bundle: str | Path, opts: HfrOptions | None = None, cfg: HfrConfig |
     work.rename(final)
     shutil.rmtree(old, ignore_errors=True)
     return HfrResult(final, cracks, summary, notes, n_tiles, seconds)
+
+
+def _inner(valid: np.ndarray, edge_px: float) -> np.ndarray:
+    """``valid`` less a band of ``edge_px`` along its no-data edge. Where the road ends in no-data
+    (filled with plain road colour for the detector), the detector and the ridge growth see the
+    seam as a line: on a 20 m simulated run 16 % of the refined pixels lay within 6 px of it."""
+    r = int(round(edge_px))
+    if r <= 0 or valid.all():
+        return valid
+    k = 2 * r + 1
+    return cv2.erode(valid.astype(np.uint8), np.ones((k, k), np.uint8), borderType=cv2.BORDER_CONSTANT,
+                     borderValue=1) > 0
 
 
 def _read_window(store, tu: int, tv: int, ov: int, notes: list[str]):
@@ -303,12 +317,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     ap.add_argument("--join-gap-mm", type=float, default=HfrOptions.join_gap_mm,
                     help="fragments whose ends line up across a gap this long are one crack (0 = off)")
+    ap.add_argument("--edge-mm", type=float, default=HfrOptions.edge_mm,
+                    help="report nothing this close to the strip's no-data edge (0 = off)")
     a = ap.parse_args(argv)
     say = (lambda m: None) if a.quiet else (lambda m: print(f"rover-hfr: {m}", file=sys.stderr))
     try:
         cfg = load_hfr_config(a.config)
         res = run_hfr(a.bundle, HfrOptions(a.variant, a.overlap_px, not a.no_stitch, not a.quiet,
-                                             join_gap_mm=a.join_gap_mm), cfg, say)
+                                             join_gap_mm=a.join_gap_mm, edge_mm=a.edge_mm), cfg, say)
     except RoverError as e:
         print(f"rover-hfr: error: {e}", file=sys.stderr)
         return 1
