@@ -88,6 +88,7 @@ vision:
     model: models/crack-yolov8n-seg.onnx  # YOLOv8-seg ONNX model
     confidence: 0.3  # minimum instance confidence (calibrated by the model's <model>.decode.json when it has one) (range [0.0, 1.0])
     min_length_mm: 20.0  # instances shorter than this are not reported (specks, not cracks) (range [0.0, 10000.0])
+    edge_mm: 4.0  # nothing is reported this close to the strip's no-data edge (it reads as a crack) (range [0.0, 1000.0])
     threads: 1  # onnxruntime intra-op threads of the on-board detector (range [1, 16])
     queue_size: 4  # strip stretches waiting for the detector before new ones are dropped (range [1, 100])
 

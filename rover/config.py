@@ -163,6 +163,7 @@ class DetectConfig:
     model: Path = opt(Path("models/crack-yolov8n-seg.onnx"), help="YOLOv8-seg ONNX model")
     confidence: float = opt(0.3, min=0.0, max=1.0, help="minimum instance confidence (calibrated by the model's <model>.decode.json when it has one)")
     min_length_mm: float = opt(20.0, min=0.0, max=10000.0, help="instances shorter than this are not reported (specks, not cracks)")
+    edge_mm: float = opt(4.0, min=0.0, max=1000.0, help="nothing is reported this close to the strip's no-data edge (it reads as a crack)")
     threads: int = opt(1, min=1, max=16, help="onnxruntime intra-op threads of the on-board detector")
     queue_size: int = opt(4, min=1, max=100, help="strip stretches waiting for the detector before new ones are dropped")
 

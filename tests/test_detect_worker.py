@@ -195,3 +195,27 @@ def test_rle_decode_refuses_hostile_counts():
         rle_decode([1.9, 3.2], (1, 5))
     with pytest.raises(ValueError, match="integers"):
         rle_decode([-1, 17], (4, 4))
+
+
+def test_no_data_edge_is_not_reported_as_a_crack(tmp_path):
+    """A stretch whose frames left a slanted black no-data wedge: the detector sees the black
+    edge as a crack (56 px of it on this photo before vision.no_data); nothing is kept near it."""
+    rec = Recorder()
+    img = cv2.imread(str(DATA / "images" / "013.jpg"))
+    truth = cv2.imread(str(DATA / "masks" / "013.png"), 0) > 0
+    h, w = img.shape[:2]
+    wedge = np.zeros((h, w), np.uint8)
+    cv2.fillPoly(wedge, [np.array([[0, 0], [w, 0], [w, 40], [0, 90]], np.int32)], 1)
+    valid = wedge == 0
+    img[~valid] = 0
+    st = StripStretch(index=0, u0=0, v0=0, image=img, valid=valid, mm_per_px=MM_PER_PX,
+                      pixel_to_run=pixel_to_run, t_ns=1)
+    with DetectWorker(DetectConfig(**CFG), tmp_path, rec.log_event, rec.notify) as worker:
+        worker.on_stretch(st)
+    found = np.zeros((h, w), bool)
+    for d in _read_lines(tmp_path):
+        x0, y0, x1, y1 = d["bbox_px"]
+        found[y0:y1, x0:x1] |= rle_decode(d["mask"]["counts"], tuple(d["mask"]["size"]))
+    near_edge = cv2.dilate((~valid).astype(np.uint8), np.ones((9, 9), np.uint8)) > 0   # 4 px
+    assert not (found & near_edge).any()
+    assert (found & truth & valid).sum() > 0.3 * (truth & valid).sum()     # the crack is still found

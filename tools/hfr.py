@@ -26,6 +26,7 @@ from vision.hfr.bundle_seeds import DetectionSeeds, DetectorSeeds, InstanceDetec
 from vision.crack_joining import JoinRule
 from vision.hfr.crack_index import Crack, CrackIndex
 from vision.hfr.refine import HfrConfig, load_hfr_config, refine
+from vision.no_data import fill_no_data, inner
 from vision.refine_variants import VARIANT_PLAN
 
 VARIANTS = ("yolo", *VARIANT_PLAN)
@@ -169,15 +170,13 @@ def run_hfr(bundle: str | Path, opts: HfrOptions | None = None, cfg: HfrConfig |
                         say(notes[-1])
                         bar.update(1)
                         continue
-                    if valid.any() and not valid.all():
-                        # no-data pixels are black: a dark "crack" to any detector; make them plain road
-                        bgr[~valid] = np.median(bgr[valid], axis=0).astype(np.uint8)
+                    bgr = fill_no_data(bgr, valid)       # black no-data is a dark "crack" to any detector
                     seed, conf, prob = source(wu0, wv0, bgr, valid)
                     if stages and seed.any():
                         mask = refine(bgr, seed, cfg, stages, probability=prob).mask & valid
                     else:
                         mask = seed & valid
-                    mask &= _inner(valid, opts.edge_mm / mm)
+                    mask &= inner(valid, opts.edge_mm / mm)
                     core = (ov, ov + T, ov, ov + T)
                     index.add_tile((tu, tv), wu0, wv0, mask, core, conf)
                     core_mask = mask[ov:ov + T, ov:ov + T]
@@ -214,18 +213,6 @@ def run_hfr(bundle: str | Path, opts: HfrOptions | None = None, cfg: HfrConfig |
     work.rename(final)
     shutil.rmtree(old, ignore_errors=True)
     return HfrResult(final, cracks, summary, notes, n_tiles, seconds)
-
-
-def _inner(valid: np.ndarray, edge_px: float) -> np.ndarray:
-    """``valid`` less a band of ``edge_px`` along its no-data edge. Where the road ends in no-data
-    (filled with plain road colour for the detector), the detector and the ridge growth see the
-    seam as a line: on a 20 m simulated run 16 % of the refined pixels lay within 6 px of it."""
-    r = int(round(edge_px))
-    if r <= 0 or valid.all():
-        return valid
-    k = 2 * r + 1
-    return cv2.erode(valid.astype(np.uint8), np.ones((k, k), np.uint8), borderType=cv2.BORDER_CONSTANT,
-                     borderValue=1) > 0
 
 
 def _read_window(store, tu: int, tv: int, ov: int, notes: list[str]):

@@ -26,6 +26,7 @@ import numpy as np
 from rover.config import DetectConfig
 from rover.errors import VisionError
 from vision.mask_codec import probability_encode, rle_decode, rle_encode  # noqa: F401 (rle_decode: re-exported)
+from vision.no_data import fill_no_data, inner
 from vision.tiling import TiledDetector, _touching
 from vision.types import StripStretch
 from vision.yolo_seg import Instance, YoloSegModel
@@ -134,10 +135,13 @@ class DetectWorker:
                 self.counts["busy_s"] += time.perf_counter() - t0
 
     def _process(self, stretch: StripStretch) -> None:
-        instances = self.detector.detect(stretch.image, stretch.valid)
+        # no-data as plain road, and nothing kept along its edge (vision.no_data)
+        image = fill_no_data(stretch.image, stretch.valid)
+        usable = inner(stretch.valid, self.cfg.edge_mm / stretch.mm_per_px)
+        instances = self.detector.detect(image, stretch.valid)
         for inst in instances:
             x0, y0, x1, y1 = inst.box
-            seen = stretch.valid[y0:y1, x0:x1]
+            seen = usable[y0:y1, x0:x1]
             mask = inst.mask & seen
             if not mask.any():
                 continue
