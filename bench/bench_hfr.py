@@ -187,7 +187,8 @@ def sim_run(distance_m: float, variant: str, seed_confidence: float | None = Non
         s = M.measure_cracks(band, min_length_px=opts.min_length_mm / r_mm, join=join)
         out["truth"] = {"count": s.count, "total_length_m": round(s.total_length_px * r_mm / 1000, 3),
                         "mean_width_mm": round(s.mean_width_px * r_mm, 2), "max_width_mm": round(s.max_width_px * r_mm, 2)}
-        out["hfr"] = {k: met["run"][k] for k in ("count", "total_length_m", "mean_width_mm", "max_width_mm")}
+        out["hfr"] = {k: met["run"][k] for k in ("count", "count_confirmed", "total_length_m", "total_length_confirmed_m",
+                                                 "mean_width_mm", "max_width_mm")}
         out["strip_m"] = round(float(xy1[0] - xy0[0]), 2)
         out["variant"] = variant
         # pixel agreement of the refined mask tiles with the truth mask on the strip grid

@@ -269,3 +269,19 @@ def test_nothing_is_reported_along_the_no_data_edge(tmp_path):
     H.run_hfr(b, opts, say=lambda m: None, detector=seeds)
     m = cv2.imread(str(b / "hfr" / "tiles" / "u+0000_v+0000.png"), 0) > 0
     assert m[60:64].any()
+
+
+def test_short_unsure_cracks_are_listed_but_not_confirmed(tmp_path):
+    b, _ = make_bundle(tmp_path / "run", length_px=500)
+    res = H.run_hfr(b, OPTS, say=lambda m: None)
+    geo, met = _load(b)
+    assert met["run"]["count_confirmed"] == met["run"]["count"] == 1      # one long crack
+    assert met["cracks"][0]["confirmed"] is True
+    # the same crack, judged a speck: shorter than speck_mm and less sure than speck_confidence
+    opts = H.HfrOptions(**{**OPTS.__dict__, "speck_mm": 10_000.0, "speck_confidence": 1.01})
+    H.run_hfr(b, opts, say=lambda m: None)
+    geo, met = _load(b)
+    assert met["run"]["count"] == 1 and met["run"]["count_confirmed"] == 0
+    assert met["run"]["total_length_confirmed_m"] == 0 and met["cracks"][0]["confirmed"] is False
+    page = (b / "hfr" / "report.html").read_text()
+    assert "speck?" in page and "10000 mm long" in page

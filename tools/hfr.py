@@ -46,6 +46,10 @@ class HfrOptions:
     join_gap_mm: float = 50.0          # aligned fragments this far apart are one crack (0 = off)
     join_angle_deg: float = 35.0
     edge_mm: float = 4.0               # nothing is reported this close to the strip's no-data edge
+    # a crack is "confirmed" when at least speck_mm long or detected with at least speck_confidence:
+    # the short, unsure rest are mostly texture specks (bench/RESULTS.md, HFR); they are still listed
+    speck_mm: float = 80.0
+    speck_confidence: float = 0.6
 
 
 @dataclass
@@ -196,9 +200,10 @@ def run_hfr(bundle: str | Path, opts: HfrOptions | None = None, cfg: HfrConfig |
     seconds = time.perf_counter() - t0
     meta = {"variant": opts.variant, "seeds": seeds_desc, "mm_per_px": mm, "tiles": n_tiles,
             "overlap_px": opts.overlap_px, "seconds": round(seconds, 3), "notes": notes,
-            "k1": cfg.morphology.k1, "k2": cfg.morphology.k2}
+            "k1": cfg.morphology.k1, "k2": cfg.morphology.k2,
+            "speck_mm": opts.speck_mm, "speck_confidence": opts.speck_confidence, "edge_mm": opts.edge_mm}
     to_run = store.pixel_to_run if store else (lambda uv: np.asarray(uv, float).reshape(-1, 2) * [mm / 1000, -mm / 1000])
-    geo = cracks_geojson(cracks, to_run, mm)
+    geo = cracks_geojson(cracks, to_run, mm, opts)
     met = metrics_json(summary, geo, mm, meta)
     (work / "cracks.geojson").write_text(json.dumps(geo))
     (work / "metrics.json").write_text(json.dumps(met, indent=1))
@@ -248,8 +253,9 @@ def _paint_preview(preview, bgr, valid, mask, du, dv, scale) -> None:
     preview[ya:yb, xa:xb] = small[ya - y0:yb - y0, xa - x0:xb - x0]
 
 
-def cracks_geojson(cracks: list[Crack], to_run, mm_per_px: float) -> dict:
+def cracks_geojson(cracks: list[Crack], to_run, mm_per_px: float, opts: HfrOptions | None = None) -> dict:
     """One Feature per crack (MultiPolygon, run frame metres) plus its centreline LineString."""
+    opts = opts or HfrOptions()
     feats = []
     for c in cracks:
         polys = [[_ring(to_run(o.astype(np.float64)))] for o in c.outlines]
@@ -262,6 +268,7 @@ def cracks_geojson(cracks: list[Crack], to_run, mm_per_px: float) -> dict:
                  "mean_width_mm": round(c.mean_width_px * mm_per_px, 3),
                  "max_width_mm": round(c.max_width_px * mm_per_px, 3), "branches": c.branches,
                  "confidence": round(float(c.confidence), 3),
+                 "confirmed": bool(c.length_px * mm_per_px >= opts.speck_mm or c.confidence >= opts.speck_confidence),
                  "chainage_start_m": round(float(ends[0, 0]), 4), "chainage_end_m": round(float(ends[1, 0]), 4),
                  "lateral_m": round(float(np.mean(centre[:, 1])), 4) if len(centre) else None,
                  "centreline": line,
@@ -289,8 +296,12 @@ def metrics_json(summary: M.RunSummary, geo: dict, mm_per_px: float, meta: dict)
            "sci": round(summary.sci, 4), "continuity_m": round(summary.continuity_px * k / 1000, 4),
            "branches": summary.branches}
     per = [{key: f["properties"][key] for key in ("id", "length_m", "mean_width_mm", "max_width_mm", "branches",
-                                                   "confidence", "chainage_start_m", "chainage_end_m", "lateral_m")}
+                                                   "confidence", "confirmed", "chainage_start_m", "chainage_end_m",
+                                                   "lateral_m")}
            for f in geo["features"] if f["properties"]["kind"] == "crack"]
+    sure = [c for c in per if c["confirmed"]]
+    run["count_confirmed"] = len(sure)
+    run["total_length_confirmed_m"] = round(sum(c["length_m"] for c in sure), 4)
     return {"format": "rover-hfr-metrics", "version": 1, **meta, "run": run, "cracks": per}
 
 
@@ -306,12 +317,17 @@ def main(argv: list[str] | None = None) -> int:
                     help="fragments whose ends line up across a gap this long are one crack (0 = off)")
     ap.add_argument("--edge-mm", type=float, default=HfrOptions.edge_mm,
                     help="report nothing this close to the strip's no-data edge (0 = off)")
+    ap.add_argument("--speck-mm", type=float, default=HfrOptions.speck_mm,
+                    help="cracks shorter than this and below --speck-confidence are listed but not confirmed")
+    ap.add_argument("--speck-confidence", type=float, default=HfrOptions.speck_confidence,
+                    help="detection confidence that confirms a short crack")
     a = ap.parse_args(argv)
     say = (lambda m: None) if a.quiet else (lambda m: print(f"rover-hfr: {m}", file=sys.stderr))
     try:
         cfg = load_hfr_config(a.config)
         res = run_hfr(a.bundle, HfrOptions(a.variant, a.overlap_px, not a.no_stitch, not a.quiet,
-                                             join_gap_mm=a.join_gap_mm, edge_mm=a.edge_mm), cfg, say)
+                                             join_gap_mm=a.join_gap_mm, edge_mm=a.edge_mm, speck_mm=a.speck_mm,
+                                             speck_confidence=a.speck_confidence), cfg, say)
     except RoverError as e:
         print(f"rover-hfr: error: {e}", file=sys.stderr)
         return 1

@@ -137,7 +137,8 @@ def write_report(path: Path, facts: dict, met: dict, geo: dict, preview: np.ndar
     table = "\n".join(
         f"<tr><td>{c['id']}</td><td>{c['chainage_start_m']:.3f}</td><td>{c['chainage_end_m']:.3f}</td>"
         f"<td>{c['length_m']:.3f}</td><td>{c['mean_width_mm']:.2f}</td><td>{c['max_width_mm']:.2f}</td>"
-        f"<td>{_fmt(c['lateral_m'], 3)}</td><td>{c['branches']}</td><td>{c['confidence']:.2f}</td></tr>"
+        f"<td>{_fmt(c['lateral_m'], 3)}</td><td>{c['branches']}</td><td>{c['confidence']:.2f}</td>"
+        f"<td>{'yes' if c.get('confirmed', True) else 'speck?'}</td></tr>"
         for c in met["cracks"])
     page = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8">
@@ -156,14 +157,16 @@ th {{ background: #eee; }} td:first-child, th:first-child {{ text-align: left; }
 <h2>Run</h2>
 <table class="facts">{''.join(f'<tr><th>{e(k)}</th><td>{_fmt(v)}</td></tr>' for k, v in fact_rows)}</table>
 <h2>Summary (method's Table 5)</h2>
-<table class="summary"><tr><th>Cracks</th><th>Total length (m)</th><th>Mean width (mm)</th><th>Max width (mm)</th>
+<table class="summary"><tr><th>Cracks</th><th>Confirmed</th><th>Total length (m)</th><th>Mean width (mm)</th><th>Max width (mm)</th>
 <th>SCI</th><th>Continuity (m)</th><th>Branches</th></tr>
-<tr><td>{run['count']}</td><td>{run['total_length_m']:.3f}</td><td>{run['mean_width_mm']:.2f}</td>
+<tr><td>{run['count']}</td><td>{run.get('count_confirmed', run['count'])}</td><td>{run['total_length_m']:.3f}</td><td>{run['mean_width_mm']:.2f}</td>
 <td>{run['max_width_mm']:.2f}</td><td>{run['sci']:.3f}</td><td>{run['continuity_m']:.3f}</td><td>{run['branches']}</td></tr></table>
 {('<h2>Notes</h2><ul class="notes">' + ''.join(f'<li>{e(n)}</li>' for n in met.get('notes', [])) + '</ul>') if met.get('notes') else ''}
 <h2>Cracks</h2>
 {('<table class="cracks"><tr><th>#</th><th>Chainage from (m)</th><th>to (m)</th><th>Length (m)</th><th>Mean width (mm)</th>'
-  '<th>Max width (mm)</th><th>Lateral (m, left +)</th><th>Branches</th><th>Confidence</th></tr>' + table + '</table>')
+  '<th>Max width (mm)</th><th>Lateral (m, left +)</th><th>Branches</th><th>Confidence</th><th>Confirmed</th></tr>'
+  + table + f'</table><p>Confirmed: at least {met.get("speck_mm", 80):g} mm long or detected with confidence '
+  f'{met.get("speck_confidence", 0.6):g} or more; the short, unsure rest are mostly texture specks.</p>')
   if met['cracks'] else '<p class="empty">No cracks found.</p>'}
 <h2>Width along chainage</h2>
 {width_plot_svg(geo)}
