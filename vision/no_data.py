@@ -18,8 +18,12 @@ def fill_no_data(bgr: np.ndarray, valid: np.ndarray) -> np.ndarray:
     when anything changes; the input itself when all or nothing is valid)."""
     if not valid.any() or valid.all():
         return bgr
+    # a 4x4 grid of the valid pixels is plenty for a fill colour (the full median cost 35 ms a stretch)
+    sample = bgr[::4, ::4][valid[::4, ::4]]
+    if not len(sample):
+        sample = bgr[valid]
     out = bgr.copy()
-    out[~valid] = np.median(bgr[valid], axis=0).astype(bgr.dtype)
+    out[~valid] = np.median(sample, axis=0).astype(bgr.dtype)
     return out
 
 
