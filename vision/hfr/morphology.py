@@ -76,10 +76,10 @@ def dilate_phase(seed: np.ndarray, mem: Membership, roi: np.ndarray, params: Mor
     the detector's mask probability, if known)."""
     allowed = (mem.p(mem.lambda1) > params.k1) & roi
     if params.growth == "ridge" and mem.ridge is not None:
-        allowed &= mem.ridge_centre & (mem.ridge >= params.ridge_min)
+        on_ridge = allowed & mem.ridge_centre & (mem.ridge >= params.ridge_min)
         if probability is not None:
-            allowed &= probability >= params.prior_min
-        return _ridge_grow(seed, allowed, params.grow_steps, (mem.p(mem.lambda1) > params.k1) & roi)
+            on_ridge &= probability >= params.prior_min
+        return _ridge_grow(seed, on_ridge, params.grow_steps, allowed)
     c1 = seed.copy()
     along = params.growth == "along" and mem.theta is not None
     if along:
