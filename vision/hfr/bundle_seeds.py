@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from rover.errors import BundleError
-from vision.hfr.seeds import Instance, SeedParams, SeedWindow, merge_instances, probability_map, seeds_from_detections
+from vision.hfr.seeds import Instance, SeedParams, SeedWindow, merge_instances, seed_window, seeds_from_detections
 from vision.mask_codec import probability_decode, rle_decode
 
 __all__ = ["SeedWindow", "SeedSource", "DetectionSeeds", "DetectorSeeds", "InstanceDetectorSeeds", "NoSeeds"]
@@ -118,8 +118,8 @@ class DetectionSeeds:
             if a1 <= u0 or b1 <= v0 or a0 >= u0 + w or b0 >= v0 + h:
                 continue
             near.append(Instance(a0 - u0, b0 - v0, inst.mask, inst.confidence, inst.probability))
-        seed, conf = merge_instances(near, (h, w), self.params)
-        return SeedWindow(seed & valid, conf, probability_map(near, (h, w), self.params))
+        sw = seed_window(near, (h, w), self.params)
+        return SeedWindow(sw.mask & valid, sw.confidence, sw.probability)
 
 
 @dataclass

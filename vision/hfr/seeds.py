@@ -104,10 +104,15 @@ def seeds_from_detections(found: Iterable, shape: tuple[int, int], params: SeedP
     """Stage 1 from detector instances (``box`` x0, y0, x1, y1, ``mask``, ``confidence`` and
     optionally ``probability``, as vision.yolo_seg gives them): the one conversion used for photos
     (rover-eval, calibration, benches) and for strips (rover-hfr detecting afresh)."""
-    params = params or SeedParams()
     inst = [Instance(i.box[0], i.box[1], i.mask, i.confidence, getattr(i, "probability", None)) for i in found]
-    seed, conf = merge_instances(inst, shape, params)
-    return SeedWindow(seed, conf, probability_map(inst, shape, params))
+    return seed_window(inst, shape, params)
+
+
+def seed_window(instances: list[Instance], shape: tuple[int, int], params: SeedParams | None = None) -> SeedWindow:
+    """Stage 1 from instances in the window's pixels: merged seeds, confidence and probability."""
+    params = params or SeedParams()
+    seed, conf = merge_instances(instances, shape, params)
+    return SeedWindow(seed, conf, probability_map(instances, shape, params))
 
 
 def seeds_from_mask(mask: np.ndarray, confidence: float = 1.0,
