@@ -10,8 +10,8 @@
 
 The detectors are taken from ``tools.eval.VARIANTS`` (``yolo``, ``classical``) when first
 called, so importing this module loads no model. YOLO seeds come with the model's mask
-probability (``tools.eval.yolo_seed_maps``), which the refinement uses; a seed detector may
-return a mask alone or a (mask, probability) pair.
+probability (``tools.eval.yolo_seed_maps``, a SeedWindow), which the refinement uses; any
+other seed detector returns a mask alone.
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from vision.hfr.refine import HfrConfig, Stages, load_hfr_config, refine
 from vision.hfr.seeds import SeedParams, SeedWindow
 
 MaskFn = Callable[[np.ndarray], np.ndarray]
-SeedFn = Callable[[np.ndarray], "np.ndarray | SeedWindow | tuple[np.ndarray, np.ndarray | None]"]
+SeedFn = Callable[[np.ndarray], "np.ndarray | SeedWindow"]
 
 # variant -> (seed detector, HFR stages or None)
 VARIANT_PLAN: dict[str, tuple[str, Stages | None]] = {
@@ -52,13 +52,10 @@ def seed_detector(name: str, params: SeedParams | None = None) -> SeedFn:
 
 
 def split_seeds(out) -> tuple[np.ndarray, np.ndarray | None]:
-    """(bool seed mask, probability or None) from what a seed detector returned: a SeedWindow,
-    a (mask, probability) pair or a plain mask."""
+    """(bool seed mask, probability or None) from what a seed detector returned: a SeedWindow
+    or a plain mask."""
     if isinstance(out, SeedWindow):
         return np.asarray(out.mask) > 0, out.probability
-    if isinstance(out, tuple):
-        mask, prob = out
-        return np.asarray(mask) > 0, prob
     return np.asarray(out) > 0, None
 
 
