@@ -117,14 +117,17 @@ def files_scenario(tree: Path, n_files: int, work: Path) -> dict:
         latencies: list[float] = []
         done = threading.Event()
 
+        started: list[float] = []
+
         def poll() -> None:
             while not done.is_set():
+                started.append(time.perf_counter() - t0)
                 latencies.append(_status_latency_s(srv.port))
                 time.sleep(0.02)
 
+        t0 = time.perf_counter()
         poller = threading.Thread(target=poll)
         poller.start()
-        t0 = time.perf_counter()
         c.request("POST", f"/bundles/{bundle}/commit", body=json.dumps(
             {"manifest_sha256": hashlib.sha256(man).hexdigest()}).encode(),
             headers={**auth, "Content-Type": "application/json"})
@@ -145,6 +148,8 @@ def files_scenario(tree: Path, n_files: int, work: Path) -> dict:
                 "commit_s": commit_s,
                 "status_during_commit_max_ms": 1000 * max(latencies),
                 "status_during_commit_median_ms": 1000 * statistics.median(latencies),
+                # when the slowest poll started, from the commit's start: which phase held the loop
+                "status_max_at_s": started[latencies.index(max(latencies))],
                 "status_polls": len(latencies), "server_phases": phases[-1] if phases else "n/a"}
     finally:
         srv.close()
@@ -251,12 +256,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--baseline", help="git revision to compare with (the code before the fix)")
     ap.add_argument("--baseline-files", type=int, default=5000)
     ap.add_argument("--skip-attack", action="store_true")
+    ap.add_argument("--keep", type=Path, help="keep the servers' data and logs in this folder (server.log)")
     a = ap.parse_args(argv)
     if a.hold_idle:
         hold_idle(*a.hold_idle)
         return 0
     with tempfile.TemporaryDirectory(prefix="bench_ingest_") as tmp:
         tmp = Path(tmp)
+        if a.keep:
+            a.keep.mkdir(parents=True, exist_ok=False)
+            tmp = a.keep
         results = _Printer()
         if a.baseline:
             base = _export(a.baseline, tmp / "base")

@@ -261,26 +261,30 @@ def rehash_delivered(target: str) -> tuple[str, int, int]:
     return files_json(rels, hashes, lengths), len(rels), sum(lengths)
 
 
-def remove_uploads(root: str, ids: list[str]) -> None:
-    """Rename each upload folder to a dot-name (start-up removes those), then remove them."""
+def remove_uploads(root: str, ids: list[str], note: str | None = None) -> None:
+    """Remove the upload folders ``ids`` under ``root``, then the ``note`` that listed them.
+
+    An upload folder holds its data and info.json only. A folder half removed when the process
+    dies has no readable info.json or no data, which start-up removes; the note covers the rest.
+    """
     root_fd = os.open(root, os.O_RDONLY | os.O_DIRECTORY)
-    doomed = []
     try:
-        for upload_id in ids:
-            try:
-                os.rename(upload_id, f".gone-{upload_id}", src_dir_fd=root_fd, dst_dir_fd=root_fd)
-                doomed.append(f".gone-{upload_id}")
-            except OSError:
-                doomed.append(upload_id)
-        for name in doomed:                      # an upload folder holds data and info.json only
-            for leaf in (DATA, "info.json"):
+        for name in ids:
+            for leaf in ("info.json", DATA):
                 try:
                     os.unlink(f"{name}/{leaf}", dir_fd=root_fd)
                 except OSError:
                     pass
             try:
                 os.rmdir(name, dir_fd=root_fd)
+            except FileNotFoundError:
+                pass
             except OSError:
                 shutil.rmtree(os.path.join(root, name), ignore_errors=True)
+        if note is not None:
+            try:
+                os.unlink(note, dir_fd=root_fd)
+            except FileNotFoundError:
+                pass
     finally:
         os.close(root_fd)

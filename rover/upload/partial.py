@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import errno
 import hashlib
 import json
@@ -24,11 +25,15 @@ import multiprocessing
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any, AsyncIterator, Awaitable, Callable
+from typing import Any, AsyncIterator, Awaitable, Callable, Iterator
 
 from core.errors import DiskFullError, ProtocolError
 from core.fileio import write_atomic
 from rover.upload.commitwork import remove_uploads, warm_up
+
+
+# a file in the upload root naming, one per line, uploads to remove (of committed bundles)
+FORGET_PREFIX = ".forget-"
 
 
 class Refused(ProtocolError):
@@ -100,7 +105,9 @@ class PartialStore:
         self.min_free_bytes = min_free_bytes
         self.max_vehicle_bytes = max_vehicle_bytes
         self.uploads: dict[str, UploadInfo] = {}
-        self.locks: dict[str, asyncio.Lock] = {}
+        # uploads with a PATCH body being written, per bundle: a commit checks its bundle in O(1),
+        # and no lock object is kept per upload (36 000 of them cost the commit a scan and the GC)
+        self._writing: dict[tuple[str, str], dict[str, str]] = {}
         # indexes and running sums, so that creation and commit cost O(1) per file, not O(uploads)
         self._by_bundle: dict[tuple[str, str], dict[str, UploadInfo]] = {}
         self._by_path: dict[tuple[str, str, str], dict[str, UploadInfo]] = {}
@@ -123,10 +130,11 @@ class PartialStore:
         self._load()
 
     def close(self) -> None:
-        """Wait for the removals still queued (their folders are dot-named: start-up would finish them)."""
-        self._remover.shutdown(wait=True)
+        """Stop promptly: removals not yet begun are cancelled (their notes stay for start-up), the
+        one running finishes."""
+        self._remover.shutdown(wait=True, cancel_futures=True)
         if self._procs is not None:
-            self._procs.shutdown(wait=True)
+            self._procs.shutdown(wait=True, cancel_futures=True)
             self._procs = None
 
     def _pool(self, n_files: int) -> Executor | None:
@@ -154,6 +162,15 @@ class PartialStore:
 
     # ---- start-up ------------------------------------------------------------
     def _load(self) -> None:
+        # uploads of committed bundles whose removal a stop or a crash cut short
+        names = {e.name for e in self.root.iterdir()}
+        for note in sorted(n for n in names if n.startswith(FORGET_PREFIX)):
+            try:
+                ids = (self.root / note).read_text(errors="replace").split("\n")
+            except OSError:
+                continue          # left to the dot-name clean-up below
+            # only this folder's own entries: a note never reaches outside the upload root
+            remove_uploads(str(self.root), [i for i in ids if i in names and not i.startswith(".")], note)
         for entry in sorted(self.root.iterdir()):
             if entry.name.startswith("."):
                 # a creation or commit staging folder that a crash left behind
@@ -188,7 +205,6 @@ class PartialStore:
     def _forget(self, info: UploadInfo) -> None:
         if self.uploads.pop(info.id, None) is None:
             return
-        self.locks.pop(info.id, None)
         for index, key in ((self._by_bundle, (info.vehicle, info.bundle)),
                            (self._by_path, (info.vehicle, info.bundle, info.path))):
             group = index.get(key)
@@ -311,10 +327,14 @@ class PartialStore:
             self._forget(info)
         ids = [info.id for info in infos]
         if ids:
-            # tens of thousands of renames must not stall the event loop: in the thread, or with
+            # the ids first, in a note that start-up honours: a stop cancels the removals not yet
+            # begun (a 36 000-file bundle's took minutes on a busy disk) and a crash loses none
+            note = f"{FORGET_PREFIX}{uuid.uuid4().hex}"
+            (self.root / note).write_text("\n".join(ids))
+            # tens of thousands of removals must not stall the event loop: in the thread, or with
             # many, in a commit process
             pool = self._procs if self._procs is not None and len(ids) >= 64 else self._remover
-            pool.submit(remove_uploads, str(self.root), ids)
+            pool.submit(remove_uploads, str(self.root), ids, note)
 
     def expire(self) -> int:
         gone = [u for u in self.uploads.values() if self.is_expired(u)]
@@ -326,8 +346,27 @@ class PartialStore:
         write_json_atomic(self.root / info.id / "info.json", asdict(info))
 
     # ---- data ----------------------------------------------------------------
-    def lock(self, info: UploadInfo) -> asyncio.Lock:
-        return self.locks.setdefault(info.id, asyncio.Lock())
+    @contextlib.contextmanager
+    def writing(self, info: UploadInfo) -> Iterator[None]:
+        """Mark ``info`` as being written for the block; Refused(423) if it already is."""
+        key = (info.vehicle, info.bundle)
+        busy = self._writing.setdefault(key, {})
+        if info.id in busy:
+            raise Refused(423, "another PATCH of this upload is in progress")
+        busy[info.id] = info.path
+        try:
+            yield
+        finally:
+            del busy[info.id]
+            if not busy:
+                del self._writing[key]
+
+    def is_writing(self, info: UploadInfo) -> bool:
+        return info.id in self._writing.get((info.vehicle, info.bundle), {})
+
+    def writing_paths(self, vehicle: str, bundle: str) -> list[str]:
+        """Paths of ``bundle`` with a PATCH body being written now."""
+        return sorted(self._writing.get((vehicle, bundle), {}).values())
 
     async def append(self, info: UploadInfo, offset: int, body: AsyncIterator[bytes],
                      expected_digest: bytes | None) -> int:

@@ -277,10 +277,7 @@ class IngestServer:
         digest = tus.parse_checksum(request.headers["Upload-Checksum"]) if "Upload-Checksum" in request.headers else None
         if request.content_length is not None and offset + request.content_length > info.length:
             raise Refused(413, f"chunk runs past the declared Upload-Length {info.length}")
-        lock = self.store.lock(info)
-        if lock.locked():
-            raise Refused(423, "another PATCH of this upload is in progress")
-        async with lock:
+        with self.store.writing(info):
             await self.store.append(info, offset, self._body(request), digest)
 
     @staticmethod
@@ -296,7 +293,7 @@ class IngestServer:
 
     async def delete(self, request: web.Request) -> web.Response:
         info = self._lookup(request)
-        if self.store.lock(info).locked():
+        if self.store.is_writing(info):
             raise Refused(423, "a PATCH of this upload is in progress")
         self.store.delete(info)
         return web.Response(status=204)
@@ -314,10 +311,9 @@ class IngestServer:
         vehicle = request["vehicle"]
         self._check_owner(bundle, vehicle)
         async with self._commit_locks.setdefault(bundle, asyncio.Lock()):
-            for u in self.store.of_bundle(vehicle, bundle):
-                lock = self.store.locks.get(u.id)
-                if lock is not None and lock.locked():
-                    raise Refused(423, f"{u.path} is still being written")
+            busy = self.store.writing_paths(vehicle, bundle)
+            if busy:
+                raise Refused(423, f"{busy[0]} is still being written")
             result: CommitResult = await commit_bundle(self.store, vehicle, bundle, manifest_sha,
                                                  self.db.delivered_by(bundle))
             await asyncio.get_running_loop().run_in_executor(
