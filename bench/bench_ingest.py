@@ -142,7 +142,10 @@ def files_scenario(tree: Path, n_files: int, work: Path) -> dict:
         time.sleep(0.2)
         phases = [ln.split("files; ", 1)[1].strip() for ln in srv.log.read_text().splitlines()
                   if "commit " in ln and ("files; plan" in ln or "files; verify" in ln)]
-        return {"files": n_files,
+        t_stop = time.perf_counter()
+        srv.close()                      # SIGTERM right after the commit: the removals still queued
+        stop_s = time.perf_counter() - t_stop
+        return {"files": n_files, "stop_after_commit_s": stop_s,
                 "creations_per_s_first_1000": k / (stamps[k] - stamps[0]),
                 "creations_per_s_last_1000": k / (stamps[-1] - stamps[-1 - k]),
                 "commit_s": commit_s,

@@ -34,6 +34,9 @@ from rover.upload.commitwork import remove_uploads, warm_up
 
 # a file in the upload root naming, one per line, uploads to remove (of committed bundles)
 FORGET_PREFIX = ".forget-"
+# uploads per removal job: a stop waits for the jobs already running or queued in a process
+# (up to 5), so they are kept short
+REMOVE_BATCH = 250
 
 
 class Refused(ProtocolError):
@@ -326,15 +329,16 @@ class PartialStore:
         for info in infos:
             self._forget(info)
         ids = [info.id for info in infos]
-        if ids:
+        # tens of thousands of removals must not stall the event loop: in the thread, or with
+        # many, in a commit process
+        pool = self._procs if self._procs is not None and len(ids) >= 64 else self._remover
+        for i in range(0, len(ids), REMOVE_BATCH):
+            part = ids[i:i + REMOVE_BATCH]
             # the ids first, in a note that start-up honours: a stop cancels the removals not yet
             # begun (a 36 000-file bundle's took minutes on a busy disk) and a crash loses none
             note = f"{FORGET_PREFIX}{uuid.uuid4().hex}"
-            (self.root / note).write_text("\n".join(ids))
-            # tens of thousands of removals must not stall the event loop: in the thread, or with
-            # many, in a commit process
-            pool = self._procs if self._procs is not None and len(ids) >= 64 else self._remover
-            pool.submit(remove_uploads, str(self.root), ids, note)
+            (self.root / note).write_text("\n".join(part))
+            pool.submit(remove_uploads, str(self.root), part, note)
 
     def expire(self) -> int:
         gone = [u for u in self.uploads.values() if self.is_expired(u)]
