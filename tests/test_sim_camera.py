@@ -301,3 +301,29 @@ def test_prefetched_windows_render_the_same_frames(road):
     finally:
         a.close()
     assert a._pool is None and a._next is None
+
+
+def test_far_rows_show_the_ground_where_the_camera_looks():
+    # the far rows blend the texture pyramid's coarser levels; cv2.pyrDown centres level-l pixel i
+    # on level-0 pixel i * 2**l, and sampling them with the pixel-area convention put that part
+    # of the frame 0.5-1.5 texture px behind and left of the truth: the stitched track then
+    # drifted to the right by ~0.7 mm per metre on every simulated run (issue 12)
+    from vision.rectify import Rectifier
+    cfg = load_config(None, {"sim": {"road": {"length_m": 5.0, "width_m": 2.0, "seed": 3}}})
+    road = VirtualRoad(cfg.sim.road)
+    model = CameraModel.default(800, 600)
+    rect = Rectifier(model, 1.0, 0.55, 0.4)
+    ren = GroundRenderer(model, road, prefetch=False)
+    x0 = 2.0
+    img = ren.render(CameraPose(x0, 0.0, model.height_m, 0.0, model.tilt_deg), motion_blur=False)
+    bev = cv2.cvtColor(rect.warp(img), cv2.COLOR_BGR2GRAY).astype(np.float32)
+    c, r = np.meshgrid(np.arange(rect.width, dtype=np.float64), np.arange(rect.height, dtype=np.float64))
+    ground = rect.bev_px_to_ground(np.stack([c.ravel(), r.ravel()], 1)) + (x0, 0.0)
+    tex, _ = road.texture(x0 - 0.5, x0 + 1.0)
+    uv = road.ground_to_texture_px(ground, x0 - 0.5).reshape(rect.height, rect.width, 2).astype(np.float32)
+    true = cv2.remap(cv2.cvtColor(tex, cv2.COLOR_BGR2GRAY), uv[..., 0], uv[..., 1], cv2.INTER_LINEAR).astype(np.float32)
+    far = slice(rect.width - 192, rect.width)                   # 0.36-0.55 m ahead: the coarse levels' rows
+    win = cv2.createHanningWindow((192, 192), cv2.CV_32F)
+    shifts = np.array([cv2.phaseCorrelate(true[r0:r0 + 192, far], bev[r0:r0 + 192, far], win)[0]
+                       for r0 in range(20, rect.height - 212, 96)])
+    assert np.abs(shifts.mean(axis=0)).max() < 0.08, shifts     # the area convention: ~0.3 px in both

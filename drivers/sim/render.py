@@ -188,8 +188,11 @@ class GroundRenderer:
         for lvl, (r0, r1) in enumerate(bands):
             img = np.zeros((h, w, 3), np.uint8)
             if r1 > r0:
-                scale = 0.5 ** lvl
-                ml = m[r0:r1] * scale + (0.5 * scale - 0.5) if lvl else m[r0:r1]
+                # cv2.pyrDown centres level-l pixel i on level-0 pixel i * 2**l (a symmetric
+                # kernel on the even pixels), so the coordinates scale with no offset; the
+                # pixel-area convention (+0.5 * scale - 0.5) put far rows 0.5-1.5 mm behind and
+                # left of where the camera looks: a lateral drift of the stitched track (issue 12)
+                ml = m[r0:r1] * (0.5 ** lvl) if lvl else m[r0:r1]
                 # fixed-point maps: remap runs about twice as fast as with float maps
                 m1, m2 = cv2.convertMaps(ml, None, cv2.CV_16SC2)
                 img[r0:r1] = cv2.remap(wnd.levels[lvl], m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
