@@ -86,8 +86,22 @@ def _status_latency_s(port: int, vehicle: str = "rover02") -> float:
     return time.perf_counter() - t0
 
 
+def _loop_holds(log: Path) -> str:
+    """The server's own account of what held its loop (its LoopWatch warnings), worst first."""
+    holds = []
+    for line in log.read_text().splitlines():
+        if "event loop held for" in line:
+            holds.append((float(line.split("held for ")[1].split()[0]), "loop"))
+        elif "garbage collection of generation" in line:
+            holds.append((float(line.split(" for ")[1].split()[0]), "gc" + line.split("generation ")[1][0]))
+    holds.sort(reverse=True)
+    return " ".join(f"{ms:.0f}:{what}" for ms, what in holds[:6]) or "none over 20 ms"
+
+
 def files_scenario(tree: Path, n_files: int, work: Path) -> dict:
-    srv = Server(tree, work / "data", "--max-bundle-mb", "100000", "--min-free-mb", "0")
+    # this tree's server logs what held its loop (a baseline tree may not have the option)
+    watch = ["--loop-warn-ms", "20"] if tree == REPO else []
+    srv = Server(tree, work / "data", "--max-bundle-mb", "100000", "--min-free-mb", "0", *watch)
     try:
         bundle = "20261215T060000Z_rover01"
         auth = {"Authorization": f"Bearer {TOKENS['rover01']}", "Tus-Resumable": TUS}
@@ -153,7 +167,8 @@ def files_scenario(tree: Path, n_files: int, work: Path) -> dict:
                 "status_during_commit_median_ms": 1000 * statistics.median(latencies),
                 # when the slowest poll started, from the commit's start: which phase held the loop
                 "status_max_at_s": started[latencies.index(max(latencies))],
-                "status_polls": len(latencies), "server_phases": phases[-1] if phases else "n/a"}
+                "status_polls": len(latencies), "server_phases": phases[-1] if phases else "n/a",
+                "loop_held_ms": _loop_holds(srv.log)}
     finally:
         srv.close()
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import logging
 import signal
 import subprocess
@@ -72,6 +73,10 @@ async def _serve(server: IngestServer, cfg: IngestConfig, engine_argv: list[str]
         if cfg.worker:
             worker = start_worker(cfg, engine_argv)
         port = listener.port
+        # the imports' and the set-up's objects live as long as the process: out of every full
+        # collection, which otherwise scans them each time (tens of ms that hold every request)
+        gc.collect()
+        gc.freeze()
         print(f"rover-ingest: listening on http://{cfg.host}:{port} data={cfg.data}", flush=True)
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()

@@ -314,8 +314,11 @@ class PartialStore:
         self._forget(info)
         shutil.rmtree(self.root / info.id, ignore_errors=True)
 
-    async def delete_many_soon(self, infos: list[UploadInfo], batch: int = 2000) -> None:
-        """:meth:`delete_many_later`, forgetting ``batch`` at a time so other requests are served between."""
+    async def delete_many_soon(self, infos: list[UploadInfo], batch: int = REMOVE_BATCH) -> None:
+        """:meth:`delete_many_later`, forgetting ``batch`` at a time so other requests are served between.
+
+        A request waiting meanwhile advances one step (accept, read, answer) per batch, so a batch
+        must be short: with 2 000 a batch took 12 ms and another vehicle's /status 80 ms."""
         for i in range(0, len(infos), batch):
             self.delete_many_later(infos[i:i + batch])
             await asyncio.sleep(0)

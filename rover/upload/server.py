@@ -33,6 +33,7 @@ from rover.upload.guard import ConnectionGuard, Listener
 from rover.upload.assemble import CommitResult, Incomplete, commit_bundle
 from rover.upload.hfrqueue import IngestDB
 from rover.upload.partial import PartialStore, Refused, UploadInfo, _hash_file
+from rover.upload.loopwatch import LoopWatch
 from rover.upload.tokens import TokenStore
 from rover.upload.worker import EngineOptions
 
@@ -66,6 +67,9 @@ class IngestConfig(EngineOptions):
     commit_process_files: int = opt(2000, min=0, max=100_000_000,
                                     help="a commit of this many files or more hashes and links them in a "
                                          "worker process, off the event loop's GIL (0: every commit)")
+    loop_warn_ms: float = opt(100.0, min=0.0, max=60_000.0,
+                              help="log a warning when the event loop or the garbage collector held every "
+                                   "request this long (0: off)")
 
 
 def _http_date(t: float) -> str:
@@ -142,7 +146,12 @@ class IngestServer:
         app.router.add_get("/status", self.status)
         app.on_startup.append(self._start_reaper)
         app.on_cleanup.append(self._stop_reaper)
+        app.cleanup_ctx.append(self._watch_loop)
         return app
+
+    async def _watch_loop(self, app: web.Application) -> AsyncIterator[None]:
+        async with LoopWatch(self.cfg.loop_warn_ms):
+            yield
 
     async def _start_reaper(self, app: web.Application) -> None:
         period = max(1.0, min(60.0, self.cfg.expire_hours * 3600.0 / 4))
