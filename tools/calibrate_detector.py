@@ -35,7 +35,9 @@ from vision.datasplit import labelled_pairs, load_split
 from vision.model_files import resolve_model
 from vision.scoring import Counts, read_pair
 from vision.metrics import within_px
-from vision.detector_calibration import DecodeSettings, file_sha256, fit_platt, save_decode_settings
+from vision.detector_calibration import (DecodeSettings, file_sha256, fit_platt, load_decode_settings,
+                                         save_decode_settings)
+from vision.photometric import PhotometricParams, fit_on_files
 from vision.tiling import MIN_CONFIDENCE, Seen, merge_instances
 from vision.yolo_seg import Instance, YoloSegModel, instances_to_mask
 
@@ -102,7 +104,9 @@ def calibrate(model_path: Path, split: Path, thresholds: list[float], floor: flo
               max_photos: int = 0) -> DecodeSettings:
     sets = training_photos(split, datasets, data, max_photos)
     sha = file_sha256(model_path)
-    model = YoloSegModel(model_path, calibrated=False, mask_threshold=min(thresholds))
+    # the input normalisation first: the scores are calibrated on what the model will be fed
+    photometric = photometric_targets(split, datasets, data)
+    model = YoloSegModel(model_path, calibrated=False, mask_threshold=min(thresholds), photometric=photometric)
     cap = model.max_instances
     found = {name: candidates(model, photos) for name, photos in sets.items()}
     model.close()
@@ -122,7 +126,7 @@ def calibrate(model_path: Path, split: Path, thresholds: list[float], floor: flo
         except ModelError as e:      # at this threshold the masks no longer tell cracks apart
             say(f"mask threshold {mt:.2f}: skipped, {e}")
             continue
-        s = DecodeSettings(sha, mt, a, b)
+        s = DecodeSettings(sha, mt, a, b, photometric=photometric.to_dict())
         per = {}
         for name, photos in sets.items():
             c = Counts()
@@ -159,6 +163,28 @@ def calibrate(model_path: Path, split: Path, thresholds: list[float], floor: flo
     return best[1]
 
 
+def add_photometric(model_path: Path, split: Path, datasets: list[str] | None = None,
+                    data: Path | None = None) -> tuple[Path, PhotometricParams]:
+    """Fit the input normalisation's targets on the split's training photos into the model's
+    existing decode settings; ModelError when it has none."""
+    s = load_decode_settings(model_path)
+    if s is None:
+        raise ModelError(f"{model_path} has no decode settings to add the photometric targets to: calibrate it first")
+    p = photometric_targets(split, datasets, data)
+    s.photometric = p.to_dict()
+    s.fitted_on = dict(s.fitted_on or {}, photometric={"split": str(split), "part": "train",
+                                                       "datasets": datasets or list(load_split(split))})
+    return save_decode_settings(model_path, s), p
+
+
+def photometric_targets(split: Path, datasets: list[str] | None = None, data: Path | None = None) -> PhotometricParams:
+    """The input normalisation's targets from the split's training photos as shot (not the
+    painted-out copies), every dataset's photos pooled."""
+    photos = [i for name, sp in load_split(split).items() if not datasets or name in datasets
+              for i, _ in labelled_pairs(sp, "train", data)]
+    return fit_on_files(photos)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tools.calibrate_detector", description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", type=Path, default=None, help="ONNX file (default: the shipped one)")
@@ -169,10 +195,18 @@ def main(argv: list[str] | None = None) -> int:
                     help="at most this many training photos per dataset (a seeded sample; 0 = all)")
     ap.add_argument("--mask-thresholds", default="0.5,0.6,0.7,0.75,0.8,0.85,0.9")
     ap.add_argument("--floor", type=float, default=MIN_CONFIDENCE, help="calibrated confidence floor")
+    ap.add_argument("--photometric-only", action="store_true",
+                    help="only fit the input normalisation's targets on the training photos and add them to "
+                         "the model's existing decode settings (score calibration and mask threshold kept)")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     try:
         model = resolve_model(args.model)
+        if args.photometric_only:
+            path, p = add_photometric(model, args.split, [d for d in args.datasets.split(",") if d] or None, args.data)
+            print(f"calibrate_detector: {path}: photometric targets median luma {p.median_luma:.1f}, "
+                  f"luma spread {p.std_luma:.2f}")
+            return 0
         s = calibrate(model, args.split, [float(x) for x in args.mask_thresholds.split(",")], args.floor,
                       [d for d in args.datasets.split(",") if d] or None, args.data, max_photos=args.max_photos)
         path = save_decode_settings(model, s)

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.errors import ModelError
+from core.errors import ModelError, VisionError
 
 
 @dataclass
@@ -32,6 +32,8 @@ class DecodeSettings:
     platt_a: float = 1.0          # p = sigmoid(a * logit(s) + b); (1, 0) = no change
     platt_b: float = 0.0
     fitted_on: dict = field(default_factory=dict)   # what the fit saw, for the model card
+    # the training photos' colour, exposure and contrast targets (vision.photometric); None = off
+    photometric: dict | None = None
 
     def calibrate(self, scores: np.ndarray) -> np.ndarray:
         s = np.clip(np.asarray(scores, np.float64), 1e-6, 1 - 1e-6)
@@ -68,7 +70,10 @@ def load_decode_settings(model_path: str | Path) -> DecodeSettings | None:
         s = DecodeSettings(**raw)
         if not (0.0 < s.mask_threshold < 1.0) or s.platt_a <= 0:
             raise ValueError(f"mask_threshold {s.mask_threshold} must be in (0, 1), platt_a {s.platt_a} > 0")
-    except (OSError, ValueError, TypeError) as e:
+        if s.photometric is not None:
+            from vision.photometric import PhotometricParams
+            PhotometricParams.from_dict(s.photometric)
+    except (OSError, ValueError, TypeError, VisionError) as e:
         raise ModelError(f"{p}: unreadable decode settings: {e}") from e
     actual = file_sha256(model_path)
     if s.model_sha256 != actual:

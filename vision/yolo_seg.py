@@ -18,6 +18,7 @@ import numpy as np
 
 from core.errors import ModelError, VisionError
 from vision.detector_calibration import load_decode_settings
+from vision.photometric import PhotometricParams, normalize
 from vision.model_files import resolve_model
 
 LETTERBOX_FILL = 114  # Ultralytics' padding grey; the model was trained with it
@@ -82,11 +83,13 @@ class YoloSegModel:
     def __init__(self, path: str | Path, confidence: float = 0.3, iou: float = 0.5,
                  mask_threshold: float | None = None, box_pad_frac: float = 0.1, box_pad_px: int = 8,
                  threads: int = 1, max_instances: int = 100, calibrated: bool = True,
-                 keep_probability: bool = False):
+                 keep_probability: bool = False, photometric: PhotometricParams | None = None):
         """``confidence`` floors the calibrated score when the model has decode settings
         (vision.detector_calibration), else the raw one; ``mask_threshold`` None = the model's
         own (else 0.5); ``calibrated=False`` ignores the settings (to fit new ones);
-        ``keep_probability`` fills each Instance's ``probability`` (for the offline refinement)."""
+        ``keep_probability`` fills each Instance's ``probability`` (for the offline refinement);
+        ``photometric``: the input normalisation's targets (vision.photometric), None = the decode
+        settings' own (none without settings)."""
         self.keep_probability = keep_probability
         self.path = resolve_model(path)      # 'package:NAME' = a model shipped in the package
         self.confidence = confidence
@@ -95,6 +98,9 @@ class YoloSegModel:
         self.box_pad_px = box_pad_px
         self.max_instances = max_instances
         self.decode = load_decode_settings(self.path) if calibrated else None
+        if photometric is None and self.decode is not None and self.decode.photometric is not None:
+            photometric = PhotometricParams.from_dict(self.decode.photometric)
+        self.photometric = photometric
         if mask_threshold is None:
             mask_threshold = self.decode.mask_threshold if self.decode else 0.5
         self.mask_threshold = mask_threshold
@@ -168,6 +174,8 @@ class YoloSegModel:
             raise VisionError(f"expected an H x W x 3 uint8 BGR image, got "
                               f"{None if image_bgr is None else (image_bgr.shape, image_bgr.dtype)}")
         h, w = image_bgr.shape[:2]
+        if self.photometric is not None:     # this camera's colour and exposure -> the training photos'
+            image_bgr = normalize(image_bgr, self.photometric)
         lb, scale, pad_x, pad_y = self.letterbox(image_bgr)
         out0, out1 = self._run(lb)
         pred = out0[0].T                                 # (N, 4 + nc + 32)

@@ -1,0 +1,112 @@
+"""Normalize: bring a photo's colour balance, exposure and contrast to what the detector was trained on.
+
+A detector trained on two cameras' photos still reads a dark underpass or another lens's colour
+cast as a new kind of texture and raises false cracks there (the camera proxies of
+``bench.bench_domain``: exact F1 0.51 in a dark underpass and 0.42 under a colour cast, 0.62 as
+shot). Three per-image corrections, each one number measured on the image itself, undo most of it:
+
+1. white balance, grey-world: each channel scaled to the mean of the three channel means
+   (pavement is grey), the gains within ``[1 / max_gain, max_gain]``;
+2. exposure: a gamma that takes the median luma to the training photos' median;
+3. contrast: luma spread (standard deviation) scaled to the training photos' median spread,
+   around the median, by a factor within ``contrast_range``.
+
+The targets are measured on the training photos of ``models/split.json`` (:func:`fit`) and kept in
+the model's decode settings, since they describe what that model saw. All three are applied as
+one 256-entry table per channel, so a frame costs a histogram and a table lookup.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Iterable
+
+import cv2
+import numpy as np
+
+from core.errors import VisionError
+
+
+@dataclass(frozen=True)
+class PhotometricParams:
+    median_luma: float                       # the training photos' median of per-photo median luma
+    std_luma: float                          # ... and of per-photo luma standard deviation
+    max_gain: float = 1.5                    # white-balance gains within [1 / max_gain, max_gain]
+    gamma_range: tuple[float, float] = (0.5, 2.0)
+    contrast_range: tuple[float, float] = (0.8, 1.6)
+
+    def __post_init__(self) -> None:
+        if not (0 < self.median_luma < 255 and 0 < self.std_luma < 128 and self.max_gain >= 1
+                and 0 < self.gamma_range[0] <= self.gamma_range[1] and 0 < self.contrast_range[0] <= self.contrast_range[1]):
+            raise VisionError(f"photometric targets out of range: {self}")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PhotometricParams":
+        try:
+            return cls(float(d["median_luma"]), float(d["std_luma"]), float(d.get("max_gain", 1.5)),
+                       tuple(float(v) for v in d.get("gamma_range", (0.5, 2.0))),
+                       tuple(float(v) for v in d.get("contrast_range", (0.8, 1.6))))
+        except (KeyError, TypeError, ValueError) as e:
+            raise VisionError(f"photometric settings need median_luma and std_luma: {e}") from e
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+
+_LEVELS = np.arange(256, dtype=np.float64)
+
+
+def _luma_stats(image_bgr: np.ndarray) -> tuple[float, float]:
+    """Median and standard deviation of the luma, from its histogram (exact for uint8)."""
+    hist = np.bincount(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY).ravel(), minlength=256).astype(np.float64)
+    n = hist.sum()
+    median = float(np.searchsorted(np.cumsum(hist), n / 2.0))
+    mean = float(hist @ _LEVELS / n)
+    std = float(np.sqrt(max(hist @ (_LEVELS - mean) ** 2 / n, 0.0)))
+    return median, std
+
+
+def _apply(image_bgr: np.ndarray, tables: np.ndarray) -> np.ndarray:
+    """Per-channel 256-entry tables (3 x 256, float) applied to a BGR uint8 image."""
+    lut = np.clip(np.rint(tables), 0, 255).astype(np.uint8).T.reshape(256, 1, 3)
+    return cv2.LUT(image_bgr, lut)
+
+
+def normalize(image_bgr: np.ndarray, params: PhotometricParams) -> np.ndarray:
+    """A copy of the H x W x 3 uint8 BGR ``image_bgr`` with its white balance, exposure and
+    contrast brought to ``params``' targets."""
+    if image_bgr is None or image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8 \
+            or image_bgr.size == 0:
+        raise VisionError("normalize needs a non-empty H x W x 3 uint8 BGR image")
+    means = image_bgr.reshape(-1, 3).mean(axis=0)
+    gains = np.clip(means.mean() / np.maximum(means, 1e-3), 1.0 / params.max_gain, params.max_gain)
+    tables = np.clip(gains[:, None] * _LEVELS[None, :], 0, 255)                     # 1 white balance
+    m, _ = _luma_stats(_apply(image_bgr, tables))
+    m = float(np.clip(m, 1.0, 254.0))
+    gamma = float(np.clip(np.log(params.median_luma / 255.0) / np.log(m / 255.0), *params.gamma_range))
+    tables = 255.0 * (tables / 255.0) ** gamma                                      # 2 exposure
+    m, s = _luma_stats(_apply(image_bgr, tables))
+    k = float(np.clip(params.std_luma / max(s, 1.0), *params.contrast_range))
+    tables = (tables - m) * k + m                                                   # 3 contrast
+    return _apply(image_bgr, tables)
+
+
+def fit(images: Iterable[np.ndarray]) -> PhotometricParams:
+    """The targets from training photos: the median over photos of each one's median luma and spread."""
+    medians, stds = [], []
+    for img in images:
+        m, s = _luma_stats(img)
+        medians.append(m)
+        stds.append(s)
+    if not medians:
+        raise VisionError("no photos to fit the photometric targets on")
+    return PhotometricParams(float(np.median(medians)), float(np.median(stds)))
+
+
+def fit_on_files(paths: Iterable[Path]) -> PhotometricParams:
+    def read(p: Path) -> np.ndarray:
+        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if img is None:
+            raise VisionError(f"cannot read photo {p}")
+        return img
+    return fit(read(p) for p in paths)
