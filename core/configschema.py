@@ -217,16 +217,21 @@ def to_dict(obj: Any) -> Any:
     return obj
 
 
-def load_yaml(path: str | Path) -> Any:
-    """Parse a YAML file, turning every failure into a ConfigError naming the file."""
+def read_text_file(path: str | Path, what: str = "config file") -> str:
+    """A UTF-8 text file's content; ConfigError naming the file (and ``what`` it is) when it
+    cannot be read or is not UTF-8."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        return p.read_text(encoding="utf-8")
     except OSError as e:
-        raise ConfigError(f"{p}: cannot read config file: {e.strerror or e}") from e
+        raise ConfigError(f"{p}: cannot read {what}: {e.strerror or e}") from e
     except UnicodeDecodeError as e:
-        raise ConfigError(f"{p}: config file is not UTF-8 text") from e
-    return safe_load_bounded(text, str(p))
+        raise ConfigError(f"{p}: {what} is not UTF-8 text") from e
+
+
+def load_yaml(path: str | Path) -> Any:
+    """Parse a YAML file, turning every failure into a ConfigError naming the file."""
+    return safe_load_bounded(read_text_file(path), str(path))
 
 
 def load(cls: type[T], path: str | Path) -> T:

@@ -12,6 +12,7 @@ import hmac
 import re
 from pathlib import Path
 
+from core.configschema import read_text_file
 from core.errors import ConfigError
 
 _VEHICLE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
@@ -34,12 +35,7 @@ class TokenStore:
     @classmethod
     def load(cls, path: str | Path) -> "TokenStore":
         p = Path(path)
-        try:
-            text = p.read_text(encoding="utf-8")
-        except OSError as e:
-            raise ConfigError(f"{p}: cannot read tokens file: {e.strerror or e}") from e
-        except UnicodeDecodeError as e:
-            raise ConfigError(f"{p}: tokens file is not UTF-8 text") from e
+        text = read_text_file(p, "tokens file")
         digests: dict[str, bytes] = {}
         for lineno, raw in enumerate(text.splitlines(), start=1):
             line = raw.strip()
