@@ -126,5 +126,33 @@ def test_calibrate_detector_adds_the_targets_and_keeps_the_calibration(model_cop
     after = load_decode_settings(model_copy)
     assert (after.platt_a, after.platt_b, after.mask_threshold) == (before.platt_a, before.platt_b, before.mask_threshold)
     photos = [cv2.imread(str(data / "images" / f"{s}.jpg")) for s in ("013", "025", "043")]
-    assert PhotometricParams.from_dict(after.photometric) == fit(photos)
+    assert PhotometricParams.from_dict(after.photometric) == fit(photos, clamp=True)     # the default mode
+    assert calibrate_detector.main(["--model", str(model_copy), "--data", str(data), "--split", str(split),
+                                    "--photometric-only", "--photometric", "off"]) == 0
+    assert load_decode_settings(model_copy).photometric is None
     assert "median luma" in capsys.readouterr().out
+
+
+CLAMP = PhotometricParams(median_luma=145.0, std_luma=21.6, median_luma_range=(110.0, 197.0),
+                          std_luma_range=(9.5, 43.5))
+
+
+def test_clamp_leaves_a_photo_in_the_training_range_alone_and_brings_a_dark_one_to_its_edge():
+    img = _photo()
+    m, s = _luma_stats(img)
+    assert 110 < m < 197 and 9.5 < s < 43.5
+    assert np.abs(normalize(img, CLAMP).astype(int) - img).mean() < 3.0      # only the grey-world gains
+    dark = _dark(img)
+    m1, s1 = _luma_stats(normalize(dark, CLAMP))
+    assert 100 <= m1 <= 120 and m1 - _luma_stats(dark)[0] > 20                # up to the range, not the median
+
+
+def test_clamp_targets_and_their_round_trip():
+    assert CLAMP.targets(60.0, 5.0) == (110.0, 9.5)
+    assert CLAMP.targets(150.0, 30.0) == (150.0, 30.0)
+    assert CLAMP.targets(230.0, 60.0) == (197.0, 43.5)
+    assert PhotometricParams.from_dict(CLAMP.to_dict()) == CLAMP
+    with pytest.raises(VisionError):
+        PhotometricParams(145.0, 21.6, median_luma_range=(200.0, 100.0))
+    p = fit([_photo(i) for i in range(len(PHOTOS))], clamp=True)
+    assert p.median_luma_range[0] <= p.median_luma <= p.median_luma_range[1]

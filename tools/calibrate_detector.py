@@ -101,11 +101,11 @@ def at_threshold(found: list[Instance], t: float, raw_floor: float, cap: int) ->
 
 def calibrate(model_path: Path, split: Path, thresholds: list[float], floor: float,
               datasets: list[str] | None = None, data: Path | None = None, say=print,
-              max_photos: int = 0) -> DecodeSettings:
+              max_photos: int = 0, photometric_mode: str = "clamp") -> DecodeSettings:
     sets = training_photos(split, datasets, data, max_photos)
     sha = file_sha256(model_path)
     # the input normalisation first: the scores are calibrated on what the model will be fed
-    photometric = photometric_targets(split, datasets, data)
+    photometric = photometric_targets(split, datasets, data, photometric_mode)
     model = YoloSegModel(model_path, calibrated=False, mask_threshold=min(thresholds), photometric=photometric)
     cap = model.max_instances
     found = {name: candidates(model, photos) for name, photos in sets.items()}
@@ -126,7 +126,7 @@ def calibrate(model_path: Path, split: Path, thresholds: list[float], floor: flo
         except ModelError as e:      # at this threshold the masks no longer tell cracks apart
             say(f"mask threshold {mt:.2f}: skipped, {e}")
             continue
-        s = DecodeSettings(sha, mt, a, b, photometric=photometric.to_dict())
+        s = DecodeSettings(sha, mt, a, b, photometric=None if photometric is None else photometric.to_dict())
         per = {}
         for name, photos in sets.items():
             c = Counts()
@@ -164,25 +164,34 @@ def calibrate(model_path: Path, split: Path, thresholds: list[float], floor: flo
 
 
 def add_photometric(model_path: Path, split: Path, datasets: list[str] | None = None,
-                    data: Path | None = None) -> tuple[Path, PhotometricParams]:
+                    data: Path | None = None, mode: str = "clamp") -> tuple[Path, PhotometricParams | None]:
     """Fit the input normalisation's targets on the split's training photos into the model's
     existing decode settings; ModelError when it has none."""
     s = load_decode_settings(model_path)
     if s is None:
         raise ModelError(f"{model_path} has no decode settings to add the photometric targets to: calibrate it first")
-    p = photometric_targets(split, datasets, data)
-    s.photometric = p.to_dict()
-    s.fitted_on = dict(s.fitted_on or {}, photometric={"split": str(split), "part": "train",
+    p = photometric_targets(split, datasets, data, mode)
+    s.photometric = None if p is None else p.to_dict()
+    s.fitted_on = dict(s.fitted_on or {}, photometric={"split": str(split), "part": "train", "mode": mode,
                                                        "datasets": datasets or list(load_split(split))})
     return save_decode_settings(model_path, s), p
 
 
-def photometric_targets(split: Path, datasets: list[str] | None = None, data: Path | None = None) -> PhotometricParams:
+PHOTOMETRIC_MODES = ("off", "target", "clamp")
+
+
+def photometric_targets(split: Path, datasets: list[str] | None = None, data: Path | None = None,
+                        mode: str = "clamp") -> PhotometricParams | None:
     """The input normalisation's targets from the split's training photos as shot (not the
-    painted-out copies), every dataset's photos pooled."""
+    painted-out copies), every dataset's photos pooled; ``mode`` (vision.photometric): ``target``
+    brings every photo to the medians, ``clamp`` only into the photos' 5-95 % range, ``off``: None."""
+    if mode not in PHOTOMETRIC_MODES:
+        raise RoverError(f"photometric mode must be one of {', '.join(PHOTOMETRIC_MODES)}, not {mode!r}")
+    if mode == "off":
+        return None
     photos = [i for name, sp in load_split(split).items() if not datasets or name in datasets
               for i, _ in labelled_pairs(sp, "train", data)]
-    return fit_on_files(photos)
+    return fit_on_files(photos, clamp=mode == "clamp")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -195,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="at most this many training photos per dataset (a seeded sample; 0 = all)")
     ap.add_argument("--mask-thresholds", default="0.5,0.6,0.7,0.75,0.8,0.85,0.9")
     ap.add_argument("--floor", type=float, default=MIN_CONFIDENCE, help="calibrated confidence floor")
+    ap.add_argument("--photometric", choices=PHOTOMETRIC_MODES, default="clamp",
+                    help="the detector's input normalisation fitted with the settings (vision.photometric)")
     ap.add_argument("--photometric-only", action="store_true",
                     help="only fit the input normalisation's targets on the training photos and add them to "
                          "the model's existing decode settings (score calibration and mask threshold kept)")
@@ -203,12 +214,15 @@ def main(argv: list[str] | None = None) -> int:
     try:
         model = resolve_model(args.model)
         if args.photometric_only:
-            path, p = add_photometric(model, args.split, [d for d in args.datasets.split(",") if d] or None, args.data)
-            print(f"calibrate_detector: {path}: photometric targets median luma {p.median_luma:.1f}, "
-                  f"luma spread {p.std_luma:.2f}")
+            path, p = add_photometric(model, args.split, [d for d in args.datasets.split(",") if d] or None,
+                                      args.data, args.photometric)
+            print(f"calibrate_detector: {path}: " + ("no photometric normalisation" if p is None else
+                  f"photometric targets median luma {p.median_luma:.1f}, luma spread {p.std_luma:.2f}"
+                  + (f", ranges {p.median_luma_range} / {p.std_luma_range}" if p.median_luma_range else "")))
             return 0
         s = calibrate(model, args.split, [float(x) for x in args.mask_thresholds.split(",")], args.floor,
-                      [d for d in args.datasets.split(",") if d] or None, args.data, max_photos=args.max_photos)
+                      [d for d in args.datasets.split(",") if d] or None, args.data, max_photos=args.max_photos,
+                      photometric_mode=args.photometric)
         path = save_decode_settings(model, s)
     except RoverError as e:
         print(f"calibrate_detector: {e}", file=sys.stderr)

@@ -34,20 +34,35 @@ class PhotometricParams:
     max_gain: float = 1.5                    # white-balance gains within [1 / max_gain, max_gain]
     gamma_range: tuple[float, float] = (0.5, 2.0)
     contrast_range: tuple[float, float] = (0.8, 1.6)
+    # with these (the training photos' 5th-95th percentiles), exposure and contrast are only
+    # brought INTO the range: a photo like the training photos is left as it is
+    median_luma_range: tuple[float, float] | None = None
+    std_luma_range: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
+        ranges = [r for r in (self.median_luma_range, self.std_luma_range) if r is not None]
         if not (0 < self.median_luma < 255 and 0 < self.std_luma < 128 and self.max_gain >= 1
-                and 0 < self.gamma_range[0] <= self.gamma_range[1] and 0 < self.contrast_range[0] <= self.contrast_range[1]):
+                and 0 < self.gamma_range[0] <= self.gamma_range[1] and 0 < self.contrast_range[0] <= self.contrast_range[1]
+                and all(len(r) == 2 and 0 < r[0] <= r[1] < 255 for r in ranges)):
             raise VisionError(f"photometric targets out of range: {self}")
 
     @classmethod
     def from_dict(cls, d: dict) -> "PhotometricParams":
+        def pair(key: str, default):
+            v = d.get(key, default)
+            return None if v is None else tuple(float(x) for x in v)
         try:
             return cls(float(d["median_luma"]), float(d["std_luma"]), float(d.get("max_gain", 1.5)),
-                       tuple(float(v) for v in d.get("gamma_range", (0.5, 2.0))),
-                       tuple(float(v) for v in d.get("contrast_range", (0.8, 1.6))))
+                       pair("gamma_range", (0.5, 2.0)), pair("contrast_range", (0.8, 1.6)),
+                       pair("median_luma_range", None), pair("std_luma_range", None))
         except (KeyError, TypeError, ValueError) as e:
             raise VisionError(f"photometric settings need median_luma and std_luma: {e}") from e
+
+    def targets(self, median: float, std: float) -> tuple[float, float]:
+        """The median luma and spread a photo of ``median`` and ``std`` is brought to."""
+        m = self.median_luma if self.median_luma_range is None else float(np.clip(median, *self.median_luma_range))
+        s = self.std_luma if self.std_luma_range is None else float(np.clip(std, *self.std_luma_range))
+        return m, s
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
@@ -83,16 +98,19 @@ def normalize(image_bgr: np.ndarray, params: PhotometricParams) -> np.ndarray:
     tables = np.clip(gains[:, None] * _LEVELS[None, :], 0, 255)                     # 1 white balance
     m, _ = _luma_stats(_apply(image_bgr, tables))
     m = float(np.clip(m, 1.0, 254.0))
-    gamma = float(np.clip(np.log(params.median_luma / 255.0) / np.log(m / 255.0), *params.gamma_range))
+    target_m, _ = params.targets(m, 0.0)
+    gamma = float(np.clip(np.log(target_m / 255.0) / np.log(m / 255.0), *params.gamma_range))
     tables = 255.0 * (tables / 255.0) ** gamma                                      # 2 exposure
     m, s = _luma_stats(_apply(image_bgr, tables))
-    k = float(np.clip(params.std_luma / max(s, 1.0), *params.contrast_range))
+    _, target_s = params.targets(m, s)
+    k = float(np.clip(target_s / max(s, 1.0), *params.contrast_range))
     tables = (tables - m) * k + m                                                   # 3 contrast
     return _apply(image_bgr, tables)
 
 
-def fit(images: Iterable[np.ndarray]) -> PhotometricParams:
-    """The targets from training photos: the median over photos of each one's median luma and spread."""
+def fit(images: Iterable[np.ndarray], clamp: bool = False) -> PhotometricParams:
+    """The targets from training photos: the median over photos of each one's median luma and
+    spread; with ``clamp``, also their 5th-95th percentiles, to bring a photo only into that range."""
     medians, stds = [], []
     for img in images:
         m, s = _luma_stats(img)
@@ -100,13 +118,17 @@ def fit(images: Iterable[np.ndarray]) -> PhotometricParams:
         stds.append(s)
     if not medians:
         raise VisionError("no photos to fit the photometric targets on")
-    return PhotometricParams(float(np.median(medians)), float(np.median(stds)))
+    if not clamp:
+        return PhotometricParams(float(np.median(medians)), float(np.median(stds)))
+    pm, ps = np.percentile(medians, [5, 95]), np.percentile(stds, [5, 95])
+    return PhotometricParams(float(np.median(medians)), float(np.median(stds)),
+                             median_luma_range=(float(pm[0]), float(pm[1])), std_luma_range=(float(ps[0]), float(ps[1])))
 
 
-def fit_on_files(paths: Iterable[Path]) -> PhotometricParams:
+def fit_on_files(paths: Iterable[Path], clamp: bool = False) -> PhotometricParams:
     def read(p: Path) -> np.ndarray:
         img = cv2.imread(str(p), cv2.IMREAD_COLOR)
         if img is None:
             raise VisionError(f"cannot read photo {p}")
         return img
-    return fit(read(p) for p in paths)
+    return fit((read(p) for p in paths), clamp)
