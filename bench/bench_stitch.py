@@ -2,7 +2,7 @@
 localisation, peak RSS against run length, and OpenCV's cv2.Stitcher (SCANS) on the same frames.
 
     .venv/bin/python -m bench.bench_stitch --distances 10 30 --peer-m 4
-    .venv/bin/python -m bench.bench_stitch --conditions --length 30 [--rows fps4 shadows ...] [--gyro] [--new-chain]
+    .venv/bin/python -m bench.bench_stitch --conditions --length 30 [--rows fps4 shadows ...] [--gyro] [--new-chain | --fine-link]
 
 ``--conditions`` renders each row of ``drivers.sim.conditions.table`` (frame rates, speeds with
 stops, shadows, exposure steps, low texture, wet patches, a lane change, vibration x2) and prints
@@ -203,7 +203,8 @@ def condition_bundle(work: Path, length_m: float, cond, gyro: bool = False) -> P
     return b
 
 
-def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: bool = False) -> dict:
+def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: bool = False,
+                       fine_link: bool = False) -> dict:
     """Stitch one conditions bundle as `rover stitch` does and score it against the simulator's truth."""
     import csv
     import cv2
@@ -230,6 +231,8 @@ def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: b
     cfg = RoverConfig().vision.stitch
     if new_chain:                     # the opt-in chain of issue 12 (baseline trees lack the keys)
         cfg.mount_solve = cfg.fine_keyframe_link = True
+    if fine_link:                     # the finer keyframe link alone
+        cfg.fine_keyframe_link = True
     with Stitcher(cfg, cam, out) as st:
         for k, rec in enumerate(frames):
             img = rd.read_image(rec)
@@ -277,7 +280,7 @@ def run_conditions(args) -> dict:
     for c in rows:
         b = condition_bundle(args.work, args.length, c, args.gyro)
         extra = (["--baseline-tree", str(args.baseline_tree)] if args.baseline_tree else []) + \
-            (["--new-chain"] if args.new_chain else [])
+            (["--new-chain"] if args.new_chain else []) + (["--fine-link"] if args.fine_link else [])
         r = run_child(["--what", "conditions", "--bundle", str(b)] + extra)
         results[c.name] = r
         if "rungs" not in r:
@@ -290,7 +293,8 @@ def run_conditions(args) -> dict:
         print(f"| {c.name} | {r['frames']} | {r['by_image_pct']:.1f} % | {rung_s} | {r['end_drift_pct']:.3f} % | "
               f"{r['max_pos_err_mm']:.1f} mm | {r['max_jump_mm']:.1f} mm | {r['err_at_2m_mm']:.1f} mm | "
               f"{r['ms_per_frame_median']:.1f} | {r.get('max_lateral_err_mm', float('nan')):.1f} mm |", flush=True)
-    tag = ("baseline" if args.baseline_tree else "ours") + ("_gyro" if args.gyro else "") + ("_new" if args.new_chain else "")
+    tag = ("baseline" if args.baseline_tree else "ours") + ("_gyro" if args.gyro else "") + ("_new" if args.new_chain else "") + \
+        ("_fine" if args.fine_link else "")
     (args.work / f"conditions_{args.length:g}m_{tag}.json").write_text(json.dumps(results, indent=1))
     return results
 
@@ -302,7 +306,9 @@ def child(args) -> None:
         sys.path.insert(0, str(Path(args.baseline_tree).resolve()))
     if args.what == "conditions":
         # its own output folder: a baseline run may go on beside ours on the same bundles
-        r = measure_conditions(bundle, "bench_strip_baseline" if args.baseline_tree else "bench_strip", args.new_chain)
+        name = "bench_strip_baseline" if args.baseline_tree else \
+            "bench_strip" + ("_new" if args.new_chain else "") + ("_fine" if args.fine_link else "")
+        r = measure_conditions(bundle, name, args.new_chain, args.fine_link)
     elif args.what == "ours":
         r = measure_ours(bundle, args.localise)
     else:
@@ -340,6 +346,8 @@ def main() -> None:
     ap.add_argument("--baseline-tree", type=Path, help="stitch with the code of this checkout instead")
     ap.add_argument("--new-chain", action="store_true",
                     help="--conditions: stitch.mount_solve and stitch.fine_keyframe_link on")
+    ap.add_argument("--fine-link", action="store_true",
+                    help="--conditions: stitch.fine_keyframe_link on (the mount solve stays off)")
     ap.add_argument("--gyro", action="store_true", help="--conditions: bundles with the simulated gyro's pose.csv")
     args = ap.parse_args()
     if args.child:

@@ -66,3 +66,42 @@ def test_fit_rigid_exact():
     a = 0.02
     M = np.array([[np.cos(a), -np.sin(a), 5.0], [np.sin(a), np.cos(a), -7.0], [0, 0, 1]])
     assert np.allclose(fit_rigid(src, apply_h(M, src)), M)
+
+
+def test_simulated_frame_pairs_link_without_bias(tmp_path):
+    # frames the simulator renders 0.3 m apart (a keyframe link) registered as the stitcher does,
+    # against the true motion at the camera's ground point: with the renderer's coarse pyramid
+    # levels sampled half a pixel off, every link came out +0.2 px along and across (a 0.7 mm/m
+    # drift to the right and +0.07 % scale on every simulated run; issue 12)
+    import math
+    from drivers.sim.render import CameraPose, GroundRenderer
+    from drivers.sim.road import VirtualRoad
+    from rover.config import load_config
+    from vision.camera_model import CameraModel
+    from vision.enhance import enhance
+    from vision.stitch import Stitcher
+    cfg = load_config(None, {"sim": {"road": {"length_m": 4.0, "width_m": 1.2, "seed": 11}}})
+    cam = CameraModel.default(800, 600)
+    ren = GroundRenderer(cam, VirtualRoad(cfg.sim.road), prefetch=False)
+    st = Stitcher(cfg.vision.stitch, cam, tmp_path)
+
+    def pose(x, y, h):
+        return np.array([[math.cos(h), -math.sin(h), x], [math.sin(h), math.cos(h), y], [0, 0, 1.0]])
+
+    def feats(x, y, h):
+        img = ren.render(CameraPose(x, y, cam.height_m, h, cam.tilt_deg), motion_blur=False)
+        return st.registrar.detect(cv2.cvtColor(st.rect.warp(enhance(img, st.enhance_params)), cv2.COLOR_BGR2GRAY))
+
+    # a short drive, 0.15 m between frames, heading and offset wandering a little; links 0.3 m long
+    poses = [(0.4 + 0.15 * k, 0.01 * (k % 3 - 1), 0.002 * (k % 4 - 1.5)) for k in range(9)]
+    fs = [feats(*p) for p in poses]
+    errs = []
+    o = st.rect.origin_bev[:2]
+    for k in range(len(poses) - 2):
+        true = st.rect.ground_to_bev @ np.linalg.inv(pose(*poses[k])) @ pose(*poses[k + 2]) @ st.rect.bev_to_ground
+        reg = st.registrar.register(fs[k + 2], fs[k], true, st.centre_px)
+        assert reg.ok, reg.reason
+        errs.append(apply_h(reg.rigid, o[None])[0] - apply_h(true, o[None])[0])
+    st.close()
+    along, across = np.mean(errs, axis=0)
+    assert abs(along) < 0.08 and abs(across) < 0.1, (along, across)     # half-pixel levels: +0.22, +0.24
