@@ -156,3 +156,20 @@ def test_clamp_targets_and_their_round_trip():
         PhotometricParams(145.0, 21.6, median_luma_range=(200.0, 100.0))
     p = fit([_photo(i) for i in range(len(PHOTOS))], clamp=True)
     assert p.median_luma_range[0] <= p.median_luma <= p.median_luma_range[1]
+
+
+def test_statistics_are_of_the_road_not_of_a_no_data_fill():
+    img = _photo()
+    h, w = img.shape[:2]
+    window = np.zeros((h, 3 * w, 3), np.uint8)
+    window[:, :w] = img
+    window[:, w:] = np.median(img.reshape(-1, 3), axis=0).astype(np.uint8)     # the strip's flat fill
+    valid = np.zeros(window.shape[:2], bool)
+    valid[:, :w] = True
+    # the fill would pass for low contrast and have it boosted; measured on the road it is left alone
+    alone = normalize(window, CLAMP, valid)[:, :w]
+    assert np.abs(alone.astype(int) - normalize(img, CLAMP)).max() <= 1
+    assert np.abs(normalize(window, CLAMP)[:, :w].astype(int) - img).mean() > np.abs(alone.astype(int) - img).mean()
+    assert normalize(window, CLAMP, np.zeros_like(valid)) is window                # nothing to measure: as it is
+    with pytest.raises(VisionError, match="valid mask"):
+        normalize(window, CLAMP, valid[:, :w])

@@ -71,9 +71,11 @@ class PhotometricParams:
 _LEVELS = np.arange(256, dtype=np.float64)
 
 
-def _luma_stats(image_bgr: np.ndarray) -> tuple[float, float]:
-    """Median and standard deviation of the luma, from its histogram (exact for uint8)."""
-    hist = np.bincount(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY).ravel(), minlength=256).astype(np.float64)
+def _luma_stats(image_bgr: np.ndarray, valid: np.ndarray | None = None) -> tuple[float, float]:
+    """Median and standard deviation of the luma (of the ``valid`` pixels), from its histogram
+    (exact for uint8)."""
+    luma = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY)
+    hist = np.bincount(luma.ravel() if valid is None else luma[valid], minlength=256).astype(np.float64)
     n = hist.sum()
     median = float(np.searchsorted(np.cumsum(hist), n / 2.0))
     mean = float(hist @ _LEVELS / n)
@@ -87,21 +89,34 @@ def _apply(image_bgr: np.ndarray, tables: np.ndarray) -> np.ndarray:
     return cv2.LUT(image_bgr, lut)
 
 
-def normalize(image_bgr: np.ndarray, params: PhotometricParams) -> np.ndarray:
+# fewer road pixels than this share of a window say too little about its exposure: left as it is
+MIN_VALID_SHARE = 0.05
+
+
+def normalize(image_bgr: np.ndarray, params: PhotometricParams, valid: np.ndarray | None = None) -> np.ndarray:
     """A copy of the H x W x 3 uint8 BGR ``image_bgr`` with its white balance, exposure and
-    contrast brought to ``params``' targets."""
+    contrast brought to ``params``' targets, measured on its ``valid`` pixels only (a strip
+    window's no-data fill is not road: its flat colour would pass for low contrast)."""
     if image_bgr is None or image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8 \
             or image_bgr.size == 0:
         raise VisionError("normalize needs a non-empty H x W x 3 uint8 BGR image")
-    means = image_bgr.reshape(-1, 3).mean(axis=0)
+    if valid is not None:
+        if valid.shape != image_bgr.shape[:2]:
+            raise VisionError(f"valid mask {valid.shape} does not match the image {image_bgr.shape[:2]}")
+        valid = valid.astype(bool, copy=False)
+        if valid.mean() < MIN_VALID_SHARE:
+            return image_bgr
+        if valid.all():
+            valid = None
+    means = (image_bgr.reshape(-1, 3) if valid is None else image_bgr[valid]).mean(axis=0)
     gains = np.clip(means.mean() / np.maximum(means, 1e-3), 1.0 / params.max_gain, params.max_gain)
     tables = np.clip(gains[:, None] * _LEVELS[None, :], 0, 255)                     # 1 white balance
-    m, _ = _luma_stats(_apply(image_bgr, tables))
+    m, _ = _luma_stats(_apply(image_bgr, tables), valid)
     m = float(np.clip(m, 1.0, 254.0))
     target_m, _ = params.targets(m, 0.0)
     gamma = float(np.clip(np.log(target_m / 255.0) / np.log(m / 255.0), *params.gamma_range))
     tables = 255.0 * (tables / 255.0) ** gamma                                      # 2 exposure
-    m, s = _luma_stats(_apply(image_bgr, tables))
+    m, s = _luma_stats(_apply(image_bgr, tables), valid)
     _, target_s = params.targets(m, s)
     k = float(np.clip(target_s / max(s, 1.0), *params.contrast_range))
     tables = (tables - m) * k + m                                                   # 3 contrast

@@ -155,7 +155,7 @@ class TiledDetector:
         tw, th = self.model.input_size
         # a frame a little larger than the model is still one pass (the letterbox downsizes it)
         if w <= tw * 1.25 and h <= th * 1.25:
-            return [Seen(i, (0, 0, w, h)) for i in self.model.predict(image_bgr)]
+            return [Seen(i, (0, 0, w, h)) for i in self.model.predict(image_bgr, valid)]
         out = []
         for y in tile_origins(h, th, int(th * self.overlap_frac)):
             for x in tile_origins(w, tw, int(tw * self.overlap_frac)):
@@ -163,7 +163,8 @@ class TiledDetector:
                 if valid is not None and not valid[window[1]:window[3], window[0]:window[2]].any():
                     continue
                 tile = image_bgr[window[1]:window[3], window[0]:window[2]]
-                out.extend(Seen(_shift(i, x, y), window) for i in self.model.predict(tile))
+                tile_valid = None if valid is None else valid[window[1]:window[3], window[0]:window[2]]
+                out.extend(Seen(_shift(i, x, y), window) for i in self.model.predict(tile, tile_valid))
         return out
 
     def detect(self, image_bgr: np.ndarray, valid: np.ndarray | None = None) -> list[Instance]:

@@ -169,13 +169,15 @@ class YoloSegModel:
         out[pad_y:pad_y + nh, pad_x:pad_x + nw] = resized
         return out, scale, pad_x, pad_y
 
-    def predict(self, image_bgr: np.ndarray) -> list[Instance]:
+    def predict(self, image_bgr: np.ndarray, valid: np.ndarray | None = None) -> list[Instance]:
+        """Instances in ``image_bgr``; ``valid``: its road pixels (the rest is no-data fill), for
+        the input normalisation's statistics."""
         if image_bgr is None or image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
             raise VisionError(f"expected an H x W x 3 uint8 BGR image, got "
                               f"{None if image_bgr is None else (image_bgr.shape, image_bgr.dtype)}")
         h, w = image_bgr.shape[:2]
         if self.photometric is not None:     # this camera's colour and exposure -> the training photos'
-            image_bgr = normalize(image_bgr, self.photometric)
+            image_bgr = normalize(image_bgr, self.photometric, valid)
         lb, scale, pad_x, pad_y = self.letterbox(image_bgr)
         out0, out1 = self._run(lb)
         pred = out0[0].T                                 # (N, 4 + nc + 32)
