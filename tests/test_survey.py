@@ -11,7 +11,7 @@ from vision.hfr.crack_index import CrackIndex
 from vision.survey import deduct
 from vision.survey.classify import classify_cracks, orientation_of, principal_angle_deg
 from vision.survey.config import load_survey_config
-from vision.survey.measure import cross_profiles, crack_depth, peak_histogram
+from vision.survey.measure import cross_profiles, crack_depth, profile_histogram
 from vision.survey.sections import Coverage, section_edges, summarise
 
 to_run = lambda uv: np.asarray(uv, float).reshape(-1, 2) * [0.001, -0.001]     # 1 mm/px, y left = -v
@@ -172,7 +172,7 @@ def test_width_from_the_cross_profile_is_below_a_pixel(thin_px):
     dist = M.distance_map(mask)
     p = cross_profiles(img.astype(np.float32), dist, skel, ys, xs)
     assert p.ok.mean() > 0.9
-    depth = crack_depth(peak_histogram(p.peak[p.ok], dist[ys, xs][p.ok]))
+    depth = crack_depth(profile_histogram(p.area_px[p.ok], p.peak[p.ok]))
     assert depth == pytest.approx(0.5, abs=0.05)
     thin = p.ok & (xs > 30) & (xs < 170)
     est = float(np.median(p.area_px[thin])) / depth

@@ -8,8 +8,10 @@ and, with a join rule, fragments whose ends line up across a longer gap
 chainage profile binned every ``bin_px`` and simplified outlines, never pixels.
 
 Given the window's grey image, widths come from its cross-profile (:mod:`vision.survey.measure`):
-each fragment keeps the darkening integral per skeleton pixel and a histogram of its peak
-darkening, so the crack's full depth, and so its width, is read once the fragments are joined.
+each fragment keeps the darkening integral per skeleton pixel and, per block of
+``measure.BLOCK_PX`` strip pixels, a histogram of its profiles (observed width, centre
+darkening), so the strip's blur, the crack's local depths, and so its widths, are read once the
+whole run is seen and the fragments are joined.
 ``cells`` keep the skeleton binned in 2-D (``bin_px`` squares: centre, length, width sums) for
 what needs the crack's shape: orientation, lane zone, the split at section boundaries.
 """
@@ -22,7 +24,7 @@ import numpy as np
 
 from vision import metrics as M
 from vision.crack_joining import JoinRule, UnionFind, aligned_pairs, crack_ends
-from vision.crack_measure import skeleton_pixel_lengths
+from vision.crack_measure import bridged_gap_lengths, skeleton_pixel_lengths
 from vision.survey import measure as W
 
 # cells: n, sum_u, sum_v, length, sum of profile areas (ok pixels), ok pixels, sum of dt widths (other pixels)
@@ -33,6 +35,7 @@ CELL_COLS = 7
 class Fragment:
     area_px: int = 0
     length_px: float = 0.0
+    gap_px: float = 0.0                # of length_px, the gaps the pieces are joined across
     width_sum: float = 0.0
     width_n: int = 0
     width_max: float = 0.0
@@ -44,11 +47,13 @@ class Fragment:
     outlines: list[np.ndarray] = field(default_factory=list)      # (N, 2) strip px polygons
     holes: list[np.ndarray] = field(default_factory=list)         # (N, 2) strip px, holes inside the outlines
     cells: dict[tuple[int, int], np.ndarray] = field(default_factory=dict)   # (ub, vb) -> CELL_COLS sums
-    peaks: np.ndarray | None = None                               # histogram of peak darkening (measure.PEAK_BINS)
+    # (bu, bv) block -> sparse profile histograms (measure.sparse_histogram) of the block's profiles
+    blocks: dict[tuple[int, int], list] = field(default_factory=dict)
 
     def absorb(self, o: "Fragment") -> None:
         self.area_px += o.area_px
         self.length_px += o.length_px
+        self.gap_px += o.gap_px
         self.width_sum += o.width_sum
         self.width_n += o.width_n
         self.width_max = max(self.width_max, o.width_max)
@@ -67,8 +72,8 @@ class Fragment:
                 self.cells[k] = self.cells[k] + v
             else:
                 self.cells[k] = v
-        if o.peaks is not None:
-            self.peaks = o.peaks.copy() if self.peaks is None else self.peaks + o.peaks
+        for k, parts in o.blocks.items():
+            self.blocks.setdefault(k, []).extend(parts)
 
 
 @dataclass
@@ -88,6 +93,7 @@ class Crack:
     cells: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
     depth: float = 0.0             # full relative darkening of the crack (0: width from the distance map)
     holes: list[np.ndarray] = field(default_factory=list)
+    gap_px: float = 0.0            # of length_px, the gaps it is joined across (its pixels alone: length_px - gap_px)
 
     def measure(self) -> M.CrackMeasure:
         return M.CrackMeasure(self.id, self.area_px, self.length_px, self.mean_width_px, self.max_width_px,
@@ -108,6 +114,7 @@ class CrackIndex:
         self.fragments: dict[int, Fragment] = {}
         self._borders: dict[tuple[int, int], dict[str, np.ndarray]] = {}
         self._next = 1
+        self.psf_sigma_px = 0.0                    # the strip's blur read by finish() (measure.psf_sigma)
 
     def add_tile(self, key: tuple[int, int], u0: int, v0: int, mask: np.ndarray,
                  core: tuple[int, int, int, int], confidence: np.ndarray | None = None,
@@ -160,16 +167,23 @@ class CrackIndex:
         sy, sx = np.nonzero(sk)
         slab = gl[sy, sx]
         length = skeleton_pixel_lengths(w[sy, sx], d[sy, sx], nbc[sy, sx])     # the one definition
+        # and the gaps it is joined across (the whole window's pieces; each gap on the end it starts from)
+        gaps = bridged_gap_lengths(m, skel, dist, self.gap_px)[sy + r0, sx + c0]
+        length = length + gaps
+        self._accumulate(slab, "gap_px", gaps)
         widths = np.maximum(2 * d[sy, sx] - 1, 1.0)
         if grey is not None:
             pr = W.cross_profiles(grey, dist, skel, sy + r0, sx + c0, valid)
             area_ok, ok = np.where(pr.ok, pr.area_px, 0.0), pr.ok.astype(np.float64)
-            for f_id in np.unique(slab):
-                sel = (slab == f_id) & pr.ok
-                if sel.any():
-                    f = self.fragments[int(f_id)]
-                    h = W.peak_histogram(pr.peak[sel], d[sy, sx][sel])
-                    f.peaks = h if f.peaks is None else f.peaks + h
+            bk = np.stack([slab, (sx + u0 + c0) // W.BLOCK_PX, (sy + v0 + r0) // W.BLOCK_PX], 1)[pr.ok]
+            if len(bk):
+                uk, inv = np.unique(bk, axis=0, return_inverse=True)
+                inv = inv.ravel()
+                a_ok, p_ok = pr.area_px[pr.ok], pr.peak[pr.ok]
+                for i, (f_id, bu, bv) in enumerate(uk.tolist()):
+                    sel = inv == i
+                    self.fragments[int(f_id)].blocks.setdefault((bu, bv), []).append(
+                        W.sparse_histogram(a_ok[sel], p_ok[sel]))
         else:
             area_ok, ok = np.zeros(slab.size), np.zeros(slab.size)
         w_other = widths * (1.0 - ok)
@@ -260,22 +274,34 @@ class CrackIndex:
             else:
                 merged[root] = f
         cracks = []
-        # the run's typical depth, from the cracks wide enough to show theirs (vision.survey.measure)
-        run_depth = W.run_depth([f.peaks for f in merged.values() if f.peaks is not None])
-        for f in sorted(merged.values(), key=lambda f: f.u_min):
+        # the strip's blur from every profile of the run, then each crack's depth per block
+        # (vision.survey.measure): its own, its neighbours', the crack's, the run's typical depth
+        block_h = {r: {k: W.dense_histogram(v) for k, v in f.blocks.items()} for r, f in merged.items()}
+        crack_h = {r: sum(bh.values()) for r, bh in block_h.items() if bh}
+        sigma = W.psf_sigma(sum(crack_h.values()) if crack_h else None)
+        self.psf_sigma_px = sigma
+        run_depth = W.run_depth(list(crack_h.values()), sigma)
+        for root, f in sorted(merged.items(), key=lambda kv: kv[1].u_min):
             if f.length_px < self.min_length_px:
                 continue
-            depth = W.crack_depth(f.peaks, run_depth) if f.peaks is not None else 0.0
-            if self.depth is not None and f.peaks is not None:
+            depth = W.crack_depth(crack_h[root], run_depth, sigma) if root in crack_h else 0.0
+            if self.depth is not None and root in crack_h:
                 depth = self.depth
             if depth > 0:
+                blk_d = _block_depths(block_h[root], depth, sigma) if self.depth is None else {}
+                bd = lambda c: blk_d.get((int(np.floor(c[1] / c[0])) // W.BLOCK_PX, int(np.floor(c[2] / c[0])) // W.BLOCK_PX), depth)
                 # widths from the cross-profile where it was readable, the distance map elsewhere
-                bw = lambda acc: (acc[4] / depth + acc[6]) / acc[0]
-                prof = np.array([[(b + 0.5) * self.bin_px, acc[1] / acc[0], bw(acc), bw(acc)]
-                                 for b, acc in sorted(f.bins.items())]).reshape(-1, 4)
-                cell_w = lambda c: (c[4] / depth + c[6]) / c[0]
-                n_all = sum(acc[0] for acc in f.bins.values())
-                mean_w = sum(acc[4] / depth + acc[6] for acc in f.bins.values()) / max(n_all, 1)
+                cell_w = lambda c: (c[4] / bd(c) + c[6]) / c[0]
+                by_u: dict[int, list[float]] = {}
+                for (ub, _), c in f.cells.items():
+                    acc = by_u.setdefault(ub, [0.0, 0.0, 0.0])
+                    acc[0] += c[0]
+                    acc[1] += c[2]
+                    acc[2] += c[4] / bd(c) + c[6]
+                prof = np.array([[(b + 0.5) * self.bin_px, acc[1] / acc[0], acc[2] / acc[0], acc[2] / acc[0]]
+                                 for b, acc in sorted(by_u.items())]).reshape(-1, 4)
+                n_all = sum(acc[0] for acc in by_u.values())
+                mean_w = sum(acc[2] for acc in by_u.values()) / max(n_all, 1)
                 max_w = float(prof[:, 2].max()) if len(prof) else 0.0
             else:
                 prof = np.array([[(b + 0.5) * self.bin_px, acc[1] / acc[0], acc[2] / acc[0], acc[3]]
@@ -285,8 +311,22 @@ class CrackIndex:
             cells = np.array([[c[1] / c[0], c[2] / c[0], c[3], cell_w(c)]
                               for _, c in sorted(f.cells.items())]).reshape(-1, 4)
             cracks.append(Crack(len(cracks) + 1, f.area_px, f.length_px, mean_w, max_w, f.branches,
-                                f.conf_sum / max(f.area_px, 1), f.u_min, f.u_max, prof, f.outlines, cells, depth, f.holes))
+                                f.conf_sum / max(f.area_px, 1), f.u_min, f.u_max, prof, f.outlines, cells, depth, f.holes, f.gap_px))
         return cracks
+
+
+def _block_depths(hists: dict, crack_depth: float, sigma_px: float) -> dict:
+    """Depth per block of one crack: the block's own resolved profiles, else the 3 x 3 blocks
+    around it pooled, else (absent from the result) the crack's ``crack_depth``."""
+    out = {}
+    for (bu, bv), h in hists.items():
+        d, n = W.deblurred_depth(h, sigma_px)
+        if n < W.MIN_WIDE:
+            near = [hists[(bu + i, bv + j)] for i in (-1, 0, 1) for j in (-1, 0, 1) if (bu + i, bv + j) in hists]
+            d, n = W.deblurred_depth(sum(near), sigma_px)
+        if n >= W.MIN_WIDE:
+            out[(bu, bv)] = d
+    return out
 
 
 def _group_minmax(lab: np.ndarray, values: np.ndarray):
