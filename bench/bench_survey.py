@@ -179,6 +179,46 @@ def _nearest(g: dict, pts: np.ndarray, x: float, y: float, size: float) -> int:
     return best
 
 
+def strip_psf(bundle: Path, patch_px: int = 96, margin_px: int = 24) -> dict:
+    """The strip's blur against the simulator's ground (1 mm/px, before the camera): per 96 px patch
+    (every metre, five lateral positions), the Gaussian sigma (along and across travel, 0-3 px in
+    0.2 px steps) that maps the ground best onto the strip (normalised cross-correlation over
+    +-24 px of offset, so the stitch's drift does not matter). What vision.survey.measure reads from
+    the strip itself (its hairlines) can be checked against it."""
+    import cv2
+    from drivers.sim.truth import load_truth
+    from vision.strip_store import StripStore
+    truth = load_truth(bundle / "sim")
+    store = StripStore.open(bundle)
+    _, _, u1, _ = store.extent
+    x_end = float(store.pixel_to_run(np.array([[u1, 0.0]]))[0, 0])
+    sig = np.arange(0, 3.01, 0.2)
+    P, Mg = patch_px, margin_px
+    got = []
+    for x in np.arange(1.5, x_end - 1.0, 1.0):
+        tex, _ = truth.texture(x - 0.2, x + 0.2)
+        g = cv2.cvtColor(tex, cv2.COLOR_BGR2GRAY).astype(np.float32)
+        for y in (-0.3, -0.15, 0.0, 0.15, 0.3):
+            u, v = np.round(store.run_to_pixel(np.array([[x, y]]))[0]).astype(int)
+            s, val = store.read_region(u - P // 2, v - P // 2, u + P // 2, v + P // 2)
+            s = cv2.cvtColor(s, cv2.COLOR_BGR2GRAY).astype(np.float32)
+            gu, gv = np.round(truth.ground_to_texture_px(np.array([[x, y]]), x - 0.2)[0]).astype(int)
+            gp = g[gv - P // 2 - Mg: gv + P // 2 + Mg, gu - P // 2 - Mg: gu + P // 2 + Mg]
+            if not val.all() or s.std() < 4 or gp.shape != (P + 2 * Mg, P + 2 * Mg):
+                continue
+            ncc = np.array([[cv2.matchTemplate(gp if sx == sy == 0 else cv2.GaussianBlur(gp, (0, 0), max(sx, 1e-3), sigmaY=max(sy, 1e-3)),
+                                               s, cv2.TM_CCOEFF_NORMED).max() for sy in sig] for sx in sig])
+            i, j = np.unravel_index(np.argmax(ncc), ncc.shape)
+            got.append((sig[i], sig[j], ncc.max()))
+    if not got:
+        return {"patches": 0}
+    a = np.array(got)
+    return {"patches": len(a), "sigma_along_px_median": round(float(np.median(a[:, 0])), 2),
+            "sigma_across_px_median": round(float(np.median(a[:, 1])), 2),
+            "sigma_across_px_q10_q90": [round(float(v), 2) for v in np.quantile(a[:, 1], [0.1, 0.9])],
+            "ncc_median": round(float(np.median(a[:, 2])), 3)}
+
+
 def register(true_recs, det_recs, window_m: float = 1.0, reach_m: float = 0.03, rounds: int = 3) -> dict:
     """Shift the true cracks' cells onto the strip, one rigid shift per ``window_m`` of chainage.
 
@@ -366,7 +406,8 @@ def main(argv=None) -> int:
         store = StripStore.open(b)
         det_recs = classify_cracks(res.cracks, store.pixel_to_run, store.mm_per_px, cfg)
     else:
-        det_recs = _det_records(b, cfg)
+        det_recs, out["rover_psf_sigma_px"] = _det_records(b, cfg)
+    out["strip_psf_vs_ground"] = strip_psf(b)
     met = json.loads((b / "hfr" / "metrics.json").read_text())
     out["seeds"] = met.get("seeds")
     from shapely.geometry import shape
@@ -399,7 +440,7 @@ def main(argv=None) -> int:
 
 def _det_records(b: Path, cfg: SurveyConfig):
     """rover-hfr's cracks re-measured from its own mask tiles and the strip (the same code as the run:
-    the records with their cells are not written to disk)."""
+    the records with their cells are not written to disk), and the strip's blur the measure read (px)."""
     import cv2
     from vision.strip_store import StripStore
     store = StripStore.open(b)
@@ -427,6 +468,7 @@ def _det_records(b: Path, cfg: SurveyConfig):
         grey = cv2.cvtColor(reflect_no_data(bgr, valid), cv2.COLOR_BGR2GRAY).astype(np.float32)
         idx.add_tile((tu, tv), tu * T - OV, tv * T - OV, win, (OV, OV + T, OV, OV + T), None, grey, valid)
     cracks = idx.finish()
+    sigma = round(float(idx.psf_sigma_px), 3)          # the blur the measure read from the strip
     # the detector's confidence is not in the mask tiles: each crack takes the run's nearest one
     met = json.loads((b / "hfr" / "metrics.json").read_text())["cracks"]
     num = lambda v: np.nan if v is None else float(v)
@@ -435,7 +477,7 @@ def _det_records(b: Path, cfg: SurveyConfig):
         if len(key):
             d = np.abs(key - [r.chainage_start_m, r.chainage_end_m, r.lateral_m]).sum(1)
             c.confidence = float(met[int(np.argmin(np.where(np.isfinite(d), d, np.inf)))]["confidence"])
-    return classify_cracks(cracks, store.pixel_to_run, mm, cfg)
+    return classify_cracks(cracks, store.pixel_to_run, mm, cfg), sigma
 
 
 def _strip_coverage(b: Path):

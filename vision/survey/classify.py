@@ -132,7 +132,10 @@ def classify_cracks(cracks: list, to_run: Callable[[np.ndarray], np.ndarray], mm
             reasons.append(f"shorter than {rule.min_length_mm:g} mm")
         if w_mean < rule.min_width_mm:
             reasons.append(f"narrower than {rule.min_width_mm:g} mm")
-        confirmed = bool(length_m * 1000 >= speck_mm or c.confidence >= speck_confidence)
+        # the speck rule on the crack's own pixels, as the rover applies it to a detection on board
+        # (the gaps it is joined across make a crack longer, not surer)
+        pixel_mm = (c.length_px - getattr(c, "gap_px", 0.0)) * mm_per_px
+        confirmed = bool(pixel_mm >= speck_mm or c.confidence >= speck_confidence)
         if rule.specks_apart and not confirmed:
             # the rover's speck rule (vision.crack_measure): short and unsure is mostly road texture
             reasons.append(f"speck: shorter than {speck_mm:g} mm and confidence below {speck_confidence:g}")
