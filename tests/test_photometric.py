@@ -173,3 +173,48 @@ def test_statistics_are_of_the_road_not_of_a_no_data_fill():
     assert normalize(window, CLAMP, np.zeros_like(valid)) is window                # nothing to measure: as it is
     with pytest.raises(VisionError, match="valid mask"):
         normalize(window, CLAMP, valid[:, :w])
+
+
+def _vignette(img: np.ndarray, fall: float = 0.4) -> np.ndarray:
+    h, w = img.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w]
+    r2 = ((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2
+    return np.clip(img * (1.0 - fall * r2 / 2.0)[..., None], 0, 255).astype(np.uint8)
+
+
+def test_flatten_takes_out_a_vignette_and_keeps_the_cracks():
+    from vision.photometric import flatten
+    img = _photo()
+    mask = cv2.imread(str(PHOTOS[0]).replace("images", "masks").replace(".jpg", ".png"), cv2.IMREAD_GRAYSCALE) > 127
+    vig = _vignette(img)
+    h, w = img.shape[:2]
+    corner, centre = (slice(0, h // 5), slice(0, w // 5)), (slice(2 * h // 5, 3 * h // 5), slice(2 * w // 5, 3 * w // 5))
+
+    def fall_off(x):       # corner brightness against the centre's, road pixels only
+        y = cv2.cvtColor(x, cv2.COLOR_BGR2GRAY).astype(float)
+        return y[corner][~mask[corner]].mean() / y[centre][~mask[centre]].mean()
+
+    darkened = fall_off(img) - fall_off(vig)
+    assert darkened > 0.15
+    # most of the vignette is gone: flattened, the vignetted photo reads nearly as the photo flattened
+    # (a blur over an eighth of the side cannot follow the steepest corner fall-off all the way)
+    assert abs(fall_off(flatten(vig, 0.125)) - fall_off(flatten(img, 0.125))) < 0.5 * darkened
+    y = cv2.cvtColor(flatten(vig, 0.125), cv2.COLOR_BGR2GRAY).astype(float)
+    assert y[mask].mean() < y[~mask].mean() - 10                              # cracks still darker than the road
+
+
+def test_flatten_reads_the_road_only_and_travels_in_the_settings():
+    from vision.photometric import flatten
+    img = _photo()
+    h, w = img.shape[:2]
+    window = np.zeros((h, 2 * w, 3), np.uint8)
+    window[:, :w] = img
+    valid = np.zeros(window.shape[:2], bool)
+    valid[:, :w] = True
+    out = flatten(window, 0.125, valid)[:, :w]
+    # the black no-data beside the road does not darken its edge into a bright halo
+    assert abs(float(out[:, -20:].mean()) - float(img[:, -20:].mean())) < 12
+    p = PhotometricParams(145.0, 21.6, median_luma_range=(110.0, 197.0), std_luma_range=(9.5, 43.5), flat_sigma_frac=0.125)
+    assert PhotometricParams.from_dict(p.to_dict()) == p
+    with pytest.raises(VisionError):
+        PhotometricParams(145.0, 21.6, flat_sigma_frac=2.0)

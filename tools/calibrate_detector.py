@@ -177,7 +177,8 @@ def add_photometric(model_path: Path, split: Path, datasets: list[str] | None = 
     return save_decode_settings(model_path, s), p
 
 
-PHOTOMETRIC_MODES = ("off", "target", "clamp")
+PHOTOMETRIC_MODES = ("off", "target", "clamp", "flat+clamp")
+FLAT_SIGMA_FRAC = 0.125      # flat+clamp: the illumination blurred over an eighth of the photo's side
 
 
 def photometric_targets(split: Path, datasets: list[str] | None = None, data: Path | None = None,
@@ -191,7 +192,7 @@ def photometric_targets(split: Path, datasets: list[str] | None = None, data: Pa
         return None
     photos = [i for name, sp in load_split(split).items() if not datasets or name in datasets
               for i, _ in labelled_pairs(sp, "train", data)]
-    return fit_on_files(photos, clamp=mode == "clamp")
+    return fit_on_files(photos, clamp=mode != "target", flat_sigma_frac=FLAT_SIGMA_FRAC if mode == "flat+clamp" else 0.0)
 
 
 def main(argv: list[str] | None = None) -> int:

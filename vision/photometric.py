@@ -38,12 +38,15 @@ class PhotometricParams:
     # brought INTO the range: a photo like the training photos is left as it is
     median_luma_range: tuple[float, float] | None = None
     std_luma_range: tuple[float, float] | None = None
+    # > 0: first flatten the illumination (vignetting, a lamp's fall-off) by dividing by the luma
+    # blurred with this sigma, as a share of the image's longer side; 0 = off
+    flat_sigma_frac: float = 0.0
 
     def __post_init__(self) -> None:
         ranges = [r for r in (self.median_luma_range, self.std_luma_range) if r is not None]
         if not (0 < self.median_luma < 255 and 0 < self.std_luma < 128 and self.max_gain >= 1
                 and 0 < self.gamma_range[0] <= self.gamma_range[1] and 0 < self.contrast_range[0] <= self.contrast_range[1]
-                and all(len(r) == 2 and 0 < r[0] <= r[1] < 255 for r in ranges)):
+                and all(len(r) == 2 and 0 < r[0] <= r[1] < 255 for r in ranges) and 0 <= self.flat_sigma_frac <= 1):
             raise VisionError(f"photometric targets out of range: {self}")
 
     @classmethod
@@ -54,7 +57,8 @@ class PhotometricParams:
         try:
             return cls(float(d["median_luma"]), float(d["std_luma"]), float(d.get("max_gain", 1.5)),
                        pair("gamma_range", (0.5, 2.0)), pair("contrast_range", (0.8, 1.6)),
-                       pair("median_luma_range", None), pair("std_luma_range", None))
+                       pair("median_luma_range", None), pair("std_luma_range", None),
+                       float(d.get("flat_sigma_frac", 0.0)))
         except (KeyError, TypeError, ValueError) as e:
             raise VisionError(f"photometric settings need median_luma and std_luma: {e}") from e
 
@@ -108,6 +112,8 @@ def normalize(image_bgr: np.ndarray, params: PhotometricParams, valid: np.ndarra
             return image_bgr
         if valid.all():
             valid = None
+    if params.flat_sigma_frac > 0:
+        image_bgr = flatten(image_bgr, params.flat_sigma_frac, valid)                # 0 illumination
     means = (image_bgr.reshape(-1, 3) if valid is None else image_bgr[valid]).mean(axis=0)
     gains = np.clip(means.mean() / np.maximum(means, 1e-3), 1.0 / params.max_gain, params.max_gain)
     tables = np.clip(gains[:, None] * _LEVELS[None, :], 0, 255)                     # 1 white balance
@@ -123,27 +129,45 @@ def normalize(image_bgr: np.ndarray, params: PhotometricParams, valid: np.ndarra
     return _apply(image_bgr, tables)
 
 
-def fit(images: Iterable[np.ndarray], clamp: bool = False) -> PhotometricParams:
+def flatten(image_bgr: np.ndarray, sigma_frac: float, valid: np.ndarray | None = None) -> np.ndarray:
+    """``image_bgr`` divided by its large-scale luma (a Gaussian of ``sigma_frac`` of the longer
+    side, of the ``valid`` pixels only), rescaled to keep the mean: vignetting and uneven light
+    out, cracks (far thinner than the blur) kept. The blur runs at 1/8 scale."""
+    h, w = image_bgr.shape[:2]
+    luma = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    weight = np.ones_like(luma) if valid is None else valid.astype(np.float32)
+    small = (max(1, w // 8), max(1, h // 8))
+    sigma = max(sigma_frac * max(h, w) / 8.0, 0.5)
+    num = cv2.GaussianBlur(cv2.resize(luma * weight, small, interpolation=cv2.INTER_AREA), (0, 0), sigma)
+    den = cv2.GaussianBlur(cv2.resize(weight, small, interpolation=cv2.INTER_AREA), (0, 0), sigma)
+    background = cv2.resize(num / np.maximum(den, 1e-3), (w, h), interpolation=cv2.INTER_LINEAR)
+    level = float(luma[valid].mean()) if valid is not None else float(luma.mean())
+    gain = np.clip(level / np.maximum(background, 1.0), 0.5, 2.0)
+    return np.clip(image_bgr.astype(np.float32) * gain[..., None], 0, 255).astype(np.uint8)
+
+
+def fit(images: Iterable[np.ndarray], clamp: bool = False, flat_sigma_frac: float = 0.0) -> PhotometricParams:
     """The targets from training photos: the median over photos of each one's median luma and
     spread; with ``clamp``, also their 5th-95th percentiles, to bring a photo only into that range."""
     medians, stds = [], []
     for img in images:
-        m, s = _luma_stats(img)
+        m, s = _luma_stats(flatten(img, flat_sigma_frac) if flat_sigma_frac > 0 else img)
         medians.append(m)
         stds.append(s)
     if not medians:
         raise VisionError("no photos to fit the photometric targets on")
     if not clamp:
-        return PhotometricParams(float(np.median(medians)), float(np.median(stds)))
+        return PhotometricParams(float(np.median(medians)), float(np.median(stds)), flat_sigma_frac=flat_sigma_frac)
     pm, ps = np.percentile(medians, [5, 95]), np.percentile(stds, [5, 95])
     return PhotometricParams(float(np.median(medians)), float(np.median(stds)),
-                             median_luma_range=(float(pm[0]), float(pm[1])), std_luma_range=(float(ps[0]), float(ps[1])))
+                             median_luma_range=(float(pm[0]), float(pm[1])), std_luma_range=(float(ps[0]), float(ps[1])),
+                             flat_sigma_frac=flat_sigma_frac)
 
 
-def fit_on_files(paths: Iterable[Path], clamp: bool = False) -> PhotometricParams:
+def fit_on_files(paths: Iterable[Path], clamp: bool = False, flat_sigma_frac: float = 0.0) -> PhotometricParams:
     def read(p: Path) -> np.ndarray:
         img = cv2.imread(str(p), cv2.IMREAD_COLOR)
         if img is None:
             raise VisionError(f"cannot read photo {p}")
         return img
-    return fit((read(p) for p in paths), clamp)
+    return fit((read(p) for p in paths), clamp, flat_sigma_frac)
