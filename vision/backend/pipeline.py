@@ -370,7 +370,9 @@ def cracks_geojson(cracks: list[Crack], to_run, mm_per_px: float, opts: HfrOptio
                  "mean_width_mm": round(c.mean_width_px * mm_per_px, 3),
                  "max_width_mm": round(c.max_width_px * mm_per_px, 3), "branches": c.branches,
                  "confidence": round(float(c.confidence), 3),
-                 "confirmed": not is_speck(c.length_px * mm_per_px, c.confidence, opts.speck_mm, opts.speck_confidence),
+                 # a speck by its own pixels, not the gaps it is joined across (as the survey counts it)
+                 "confirmed": not is_speck((c.length_px - c.gap_px) * mm_per_px, c.confidence, opts.speck_mm,
+                                           opts.speck_confidence),
                  "chainage_start_m": round(float(ends[0, 0]), 4), "chainage_end_m": round(float(ends[1, 0]), 4),
                  "lateral_m": round(float(np.mean(centre[:, 1])), 4) if len(centre) else None,
                  "centreline": line,
