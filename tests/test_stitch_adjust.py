@@ -56,3 +56,21 @@ def test_scale_fusion_weights_by_uncertainty():
     # too short to tell
     assert fuse_scale(0.2, 0.3, 0.015, 0.003).scale == 1.0
     assert path_length(np.array([[0, 0], [3, 4], [3, 5]])) == pytest.approx(6.0)
+
+
+def test_an_along_track_step_does_not_turn_the_keyframe():
+    # the stitcher's window: frames 1-6 registered to keyframe 0, 7-9 to the new keyframe 6; the
+    # frames between the keyframes measured 2 px too far along (what pitch vibration does to the
+    # short links). Smoothing the velocity of BEV (0, 0), a corner 400 px beside the footprint's
+    # centre line, turned that step into +0.021 mrad at every keyframe: a heading drift of the
+    # whole chain (200 m simulated: 1.1 m lateral without the adjustment, 3.1 m with it; issue 12)
+    rng = np.random.default_rng(3)
+    true = [pose_to_matrix(np.array([0.0, 50.0 * k, 0.0])) for k in range(10)]
+    links = []
+    for i, j in [(1, 0), (2, 0), (3, 0), (4, 0), (5, 0), (6, 0), (7, 6), (8, 6), (9, 6)]:
+        d = 50.0 * (i - j)
+        a = np.c_[rng.uniform(0, 529 - d, 60), rng.uniform(0, 801, 60)]
+        links.append(Link(i, j, a, a + [d + (2.0 if j == 0 and i < 6 else 0.0), 0.0]))
+    out = adjust_window([t.copy() for t in true], np.arange(10) * 0.1, links, 0.05, pivot_px=(264.5, 400.5))
+    turn = [math.atan2(o[1, 0], o[0, 0]) for o in out]
+    assert max(abs(t) for t in turn[6:]) < 5e-6, turn          # pivot (0, 0): 2.1e-5

@@ -38,23 +38,26 @@ def matrix_to_pose(M: np.ndarray) -> np.ndarray:
 
 
 def adjust_window(poses: list[np.ndarray], times_s: np.ndarray, links: list[Link], smoothness: float,
-                  lever_px: float = 300.0, iterations: int = 3) -> list[np.ndarray]:
-    """Refined 3x3 poses; ``poses[0]`` stays fixed."""
-    return _solve(poses, times_s, links, smoothness, lever_px, iterations, None, (0.0, 0.0))[0]
+                  lever_px: float = 300.0, iterations: int = 3,
+                  pivot_px: tuple[float, float] = (0.0, 0.0)) -> list[np.ndarray]:
+    """Refined 3x3 poses; ``poses[0]`` stays fixed. ``pivot_px``: the BEV point whose motion the
+    smoothness term keeps steady (the footprint centre; (0, 0) = the pose's own translation)."""
+    return _solve(poses, times_s, links, smoothness, lever_px, iterations, None, (0.0, 0.0), pivot_px)[0]
 
 
 def adjust_window_mounts(poses: list[np.ndarray], mounts: np.ndarray, times_s: np.ndarray, links: list[Link],
                          smoothness: float, mount_weights: tuple[float, float], lever_px: float = 300.0,
-                         iterations: int = 3) -> tuple[list[np.ndarray], np.ndarray]:
+                         iterations: int = 3, pivot_px: tuple[float, float] = (0.0, 0.0)
+                         ) -> tuple[list[np.ndarray], np.ndarray]:
     """Refined poses and (n, 2) mounts (pitch rad, height m); links carry their flows.
 
     ``mount_weights``: prior rows' weights (keypoint px noise / mount sigma) of pitch and height.
     """
     return _solve(poses, times_s, links, smoothness, lever_px, iterations, np.array(mounts, dtype=np.float64),
-                  mount_weights)
+                  mount_weights, pivot_px)
 
 
-def _solve(poses, times_s, links, smoothness, lever_px, iterations, mounts, mount_weights):
+def _solve(poses, times_s, links, smoothness, lever_px, iterations, mounts, mount_weights, pivot_px=(0.0, 0.0)):
     n = len(poses)
     if n < 2 or not links:
         return poses, mounts
@@ -93,15 +96,21 @@ def _solve(poses, times_s, links, smoothness, lever_px, iterations, mounts, moun
             rows_r.append(r)
         # smoothness: velocity change between consecutive intervals (linear in the poses)
         w = np.sqrt(smoothness)
-        scale = np.array([lever_px, 1.0, 1.0])
+        q = pivot_px
         for k in range(2, n):
             dt1, dt0 = max(times_s[k] - times_s[k - 1], 1e-3), max(times_s[k - 1] - times_s[k - 2], 1e-3)
             dt_ref = 0.5 * (dt1 + dt0)
             coef = {k: dt_ref / dt1, k - 1: -dt_ref / dt1 - dt_ref / dt0, k - 2: dt_ref / dt0}
-            r = sum(c * x[m, :3] for m, c in coef.items()) * scale * w
+            # of the rotation (times the lever) and of the position of the pivot point: the
+            # pose's own translation is BEV (0, 0)'s, a corner 0.4 m beside the footprint, and
+            # smoothing that point's velocity turned every along-track step into a rotation
+            r = np.zeros(3)
             J = np.zeros((3, d * n))
             for m, c in coef.items():
-                J[:, d * m:d * m + 3] = np.diag(scale * w * c)
+                cs, sn = np.cos(x[m, 0]), np.sin(x[m, 0])
+                r += c * w * np.array([lever_px * x[m, 0], cs * q[0] - sn * q[1] + x[m, 1], sn * q[0] + cs * q[1] + x[m, 2]])
+                J[:, d * m:d * m + 3] = c * w * np.array([[lever_px, 0.0, 0.0], [-sn * q[0] - cs * q[1], 1.0, 0.0],
+                                                          [cs * q[0] - sn * q[1], 0.0, 1.0]])
             rows_J.append(J)
             rows_r.append(r)
         if d == 5:                                # zero-mean mount prior on every frame

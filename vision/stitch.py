@@ -401,9 +401,10 @@ class Stitcher:
         if self.cfg.mount_solve:
             poses, mounts = adjust_window_mounts(
                 [w.H for w in win], np.array([[w.pitch_rad, w.height_m] for w in win]), times, links,
-                self.cfg.ba_smoothness, (mp.point_sigma_px / mp.pitch_sigma_rad, mp.point_sigma_px / mp.height_sigma_m))
+                self.cfg.ba_smoothness, (mp.point_sigma_px / mp.pitch_sigma_rad, mp.point_sigma_px / mp.height_sigma_m),
+                pivot_px=self.centre_px)
         else:
-            poses = adjust_window([w.H for w in win], times, links, self.cfg.ba_smoothness)
+            poses = adjust_window([w.H for w in win], times, links, self.cfg.ba_smoothness, pivot_px=self.centre_px)
             mounts = np.zeros((len(win), 2))
         moved = max(float(np.abs(P[:2, 2] - w.H[:2, 2]).max()) for P, w in zip(poses, win))
         if not np.isfinite(moved) or moved > 10.0 or not np.isfinite(mounts).all():
