@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from core.errors import VisionError
+from vision.scoring import read_image
 
 
 @dataclass(frozen=True)
@@ -156,18 +157,11 @@ def fit(images: Iterable[np.ndarray], clamp: bool = False, flat_sigma_frac: floa
         stds.append(s)
     if not medians:
         raise VisionError("no photos to fit the photometric targets on")
-    if not clamp:
-        return PhotometricParams(float(np.median(medians)), float(np.median(stds)), flat_sigma_frac=flat_sigma_frac)
-    pm, ps = np.percentile(medians, [5, 95]), np.percentile(stds, [5, 95])
-    return PhotometricParams(float(np.median(medians)), float(np.median(stds)),
-                             median_luma_range=(float(pm[0]), float(pm[1])), std_luma_range=(float(ps[0]), float(ps[1])),
-                             flat_sigma_frac=flat_sigma_frac)
+    def p5_95(values: list[float]) -> tuple[float, float] | None:
+        return tuple(float(v) for v in np.percentile(values, [5, 95])) if clamp else None
+    return PhotometricParams(float(np.median(medians)), float(np.median(stds)), median_luma_range=p5_95(medians),
+                             std_luma_range=p5_95(stds), flat_sigma_frac=flat_sigma_frac)
 
 
 def fit_on_files(paths: Iterable[Path], clamp: bool = False, flat_sigma_frac: float = 0.0) -> PhotometricParams:
-    def read(p: Path) -> np.ndarray:
-        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
-        if img is None:
-            raise VisionError(f"cannot read photo {p}")
-        return img
-    return fit((read(p) for p in paths), clamp, flat_sigma_frac)
+    return fit((read_image(p, cv2.IMREAD_COLOR) for p in paths), clamp, flat_sigma_frac)
