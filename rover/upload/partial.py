@@ -173,8 +173,10 @@ class PartialStore:
             except OSError:
                 continue          # left to the dot-name clean-up below
             # only this folder's own entries: a note never reaches outside the upload root
-            remove_uploads(str(self.root), [i for i in ids if i in names and not i.startswith(".")], note)
-        for entry in sorted(self.root.iterdir()):
+            gone = {i for i in ids if i in names and not i.startswith(".")}
+            remove_uploads(str(self.root), sorted(gone), note)
+            names -= gone | {note}
+        for entry in (self.root / name for name in sorted(names)):   # the folder listed once
             if entry.name.startswith("."):
                 # a creation or commit staging folder that a crash left behind
                 shutil.rmtree(entry, ignore_errors=True)
