@@ -120,7 +120,7 @@ def train(args: argparse.Namespace) -> dict:
         deterministic=False, mask_ratio=4, overlap_mask=True, close_mosaic=args.close_mosaic, time=args.hours or None,
         # strong augmentation: any orientation, flips, brightness/contrast, scale and crops (mosaic)
         fliplr=0.5, flipud=0.5, degrees=180.0, translate=0.1, scale=args.scale, shear=2.0,
-        hsv_h=0.0, hsv_s=0.3, hsv_v=0.5, mosaic=1.0, mixup=0.0, copy_paste=0.0,
+        hsv_h=0.0, hsv_s=0.3, hsv_v=0.5, mosaic=args.mosaic, mixup=0.0, copy_paste=0.0,
         optimizer="AdamW", lr0=args.lr0, cos_lr=True, warmup_epochs=args.warmup_epochs,
         warmup_bias_lr=args.warmup_bias_lr,
         patience=0, verbose=True,
@@ -141,7 +141,7 @@ def train(args: argparse.Namespace) -> dict:
     print(f"{out}: now fit its decode settings: python -m tools.calibrate_detector --model {out}")
     record = {
         "model": str(out), "arch": args.arch, "imgsz": args.imgsz, "epochs": int(trainer.epochs), "hours_budget": args.hours,
-        "batch": args.batch, "train_seconds": round(train_s, 1), "loss": loss_opts.__dict__, "lr0": args.lr0, "warmup_epochs": args.warmup_epochs, "warmup_bias_lr": args.warmup_bias_lr,
+        "batch": args.batch, "train_seconds": round(train_s, 1), "loss": loss_opts.__dict__, "lr0": args.lr0, "mosaic": args.mosaic, "warmup_epochs": args.warmup_epochs, "warmup_bias_lr": args.warmup_bias_lr,
         "dilate_px": args.dilate_px, "crack_free_copies": args.crack_free_copies,
         "presence_target": args.presence_target, "datasets": names, "share": args.share,
         "epoch_images": args.epoch_images, "dilate_thin_only": args.dilate_thin_only, "hardware": f"{platform.processor() or platform.machine()}, "
@@ -230,6 +230,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--epochs", type=int, default=80)
     ap.add_argument("--hours", type=float, default=0.0, help="train for this wall time instead (Ultralytics `time`)")
     ap.add_argument("--close-mosaic", type=int, default=2, help="last epochs without mosaic")
+    ap.add_argument("--mosaic", type=float, default=1.0,
+                    help="mosaic probability (0 when fine-tuning weights that ended without mosaic)")
     ap.add_argument("--imgsz", type=int, default=480)
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--workers", type=int, default=1)
