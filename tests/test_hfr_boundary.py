@@ -62,3 +62,18 @@ def test_off_by_default_and_the_full_pipeline_applies_it_last():
 def test_an_empty_mask_stays_empty():
     z = np.zeros((10, 10), bool)
     assert not snap_boundary(z, np.ones((10, 10), np.float32), ~z, BoundaryParams(1, 0.3)).any()
+
+
+def test_the_snap_can_be_kept_to_wide_cracks():
+    # a hairline (3 px) and a wide crack (11 px) in one mask; the image says no band pixel is crack
+    mask = np.zeros((60, 80), bool)
+    mask[10:13, 5:75] = True
+    mask[30:41, 5:75] = True
+    psi = np.zeros(mask.shape)
+    roi = np.ones(mask.shape, bool)
+    everywhere = snap_boundary(mask, psi, roi, BoundaryParams(band_px=1, psi_min=0.3))
+    assert everywhere[10:13, 20:60].sum(axis=0).max() == 1   # the hairline thinned to its centre row
+    wide_only = snap_boundary(mask, psi, roi, BoundaryParams(band_px=1, psi_min=0.3, min_half_width_px=3.0))
+    assert wide_only[10:13, 20:60].all()                 # left as the watershed gave it
+    assert not wide_only[30, 20:60].any() and not wide_only[40, 20:60].any()   # the wide crack's edge re-decided
+    assert wide_only[31:40, 20:60].all()

@@ -101,18 +101,20 @@ def calibrate_sets(sets: dict[str, list], seeds: str, base: HfrConfig,
                    k1_grid: list[float], k2_grid: list[float], log=print,
                    entropy_grid: list[float] | None = None, ridge_grid: list[float] | None = None,
                    protect_grid: list[float] | None = None, seed_area_grid: list[int] | None = None,
-                   grow_grid: list[int] | None = None, snap_grid: list[float | None] | None = None
+                   grow_grid: list[int] | None = None, snap_grid: list[float | None] | None = None,
+                   snap_wide_grid: list[float] | None = None, snap_band_grid: list[int] | None = None
                    ) -> tuple[HfrConfig, dict]:
     """As calibrate, on several sets of (photo, label) pairs: the objective (mean of exact and
     2-px F1) is computed per set and averaged, so a set of wide cracks does not drown one of
     thin cracks by its pixel count. ``snap_grid``: boundary.psi_min values, None = no snap
-    (band_px 0); a number snaps a 1-px band."""
+    (band_px 0); a number snaps a band of the base file's width (at least 1 px), or of each of
+    ``snap_band_grid``; ``snap_wide_grid``: boundary.min_half_width_px values (snap only wide cracks)."""
     pairs = [(img, truth, name) for name, ps in sets.items() for img, truth in ps]
     best_cfg, best_info, best_score = None, None, -1.0
     for area in (seed_area_grid or [base.seeds.min_area_px]):
         b = dataclasses.replace(base, seeds=dataclasses.replace(base.seeds, min_area_px=int(area)))
         cfg, info = _calibrate_conditioning(pairs, seeds, b, k1_grid, k2_grid, log, entropy_grid,
-                                            ridge_grid, protect_grid, grow_grid, snap_grid)
+                                            ridge_grid, protect_grid, grow_grid, snap_grid, snap_wide_grid, snap_band_grid)
         log(f"seeds.min_area_px {area}: best objective {info['objective']}")
         if info["objective"] > best_score:
             best_cfg, best_info, best_score = cfg, info, info["objective"]
@@ -120,15 +122,16 @@ def calibrate_sets(sets: dict[str, list], seeds: str, base: HfrConfig,
 
 
 def _configured(base: HfrConfig, point: tuple) -> HfrConfig:
-    k1, k2, ent, ridge, protect, grow, snap = point
+    k1, k2, ent, ridge, protect, grow, snap, wide, band = point
     boundary = dataclasses.replace(base.boundary, band_px=0) if snap is None else \
-        dataclasses.replace(base.boundary, band_px=max(1, base.boundary.band_px), psi_min=snap)
+        dataclasses.replace(base.boundary, band_px=max(1, int(band)), psi_min=snap, min_half_width_px=float(wide))
     return dataclasses.replace(base, boundary=boundary, morphology=dataclasses.replace(
         base.morphology, k1=k1, k2=k2, max_entropy_bits=ent, ridge_min=ridge, protect_min=protect, grow_steps=int(grow)))
 
 
 def _calibrate_conditioning(pairs, seeds: str, base: HfrConfig, k1_grid, k2_grid, log, entropy_grid,
-                            ridge_grid, protect_grid, grow_grid=None, snap_grid=None) -> tuple[HfrConfig, dict]:
+                            ridge_grid, protect_grid, grow_grid=None, snap_grid=None, snap_wide_grid=None,
+                            snap_band_grid=None) -> tuple[HfrConfig, dict]:
     make_seed = seed_function(seeds, base.seeds)
     prepared = []
     for img, truth, name in pairs:
@@ -138,12 +141,15 @@ def _calibrate_conditioning(pairs, seeds: str, base: HfrConfig, k1_grid, k2_grid
     mb = base.morphology
     results = []
     base_snap = base.boundary.psi_min if base.boundary.band_px > 0 else None
-    grid = [(k1, k2, e, r, p, g, b) for e in (entropy_grid or [mb.max_entropy_bits])
+    wides = snap_wide_grid or [base.boundary.min_half_width_px]
+    bands = snap_band_grid or [base.boundary.band_px]
+    grid = [(k1, k2, e, r, p, g, b, w, bw) for e in (entropy_grid or [mb.max_entropy_bits])
             for r in (ridge_grid or [mb.ridge_min]) for p in (protect_grid or [mb.protect_min])
             for g in (grow_grid or [mb.grow_steps]) for b in (snap_grid or [base_snap])
+            for w in (wides if b is not None else wides[:1]) for bw in (bands if b is not None else bands[:1])
             for k1 in k1_grid for k2 in k2_grid if k2 > k1]
     for point in grid:
-        k1, k2, ent, ridge, protect, grow, snap = point
+        k1, k2, ent, ridge, protect, grow, snap, wide, band = point
         cfg = _configured(base, point)
         exact = {n: M.PixelCounts() for n in names}
         tol = {n: M.PixelCounts() for n in names}
@@ -157,7 +163,7 @@ def _calibrate_conditioning(pairs, seeds: str, base: HfrConfig, k1_grid, k2_grid
         f1t = float(np.mean([tol[n].f1 for n in names]))
         results.append((score, point, f1, iou, f1t))
         log(f"k1 {k1:.2f} k2 {k2:.2f} entropy {ent:g} bits ridge {ridge:g} protect {protect:g} grow {grow} "
-            f"snap {'off' if snap is None else snap}: "
+            f"snap {'off' if snap is None else f'{snap} band {max(1, int(band))} from half width {wide:g}'}: "
             + "; ".join(f"{n} F1 {exact[n].f1:.3f} F1@2px {tol[n].f1:.3f}" for n in names)
             + f"; objective {score:.4f}")
     if not results:
@@ -200,6 +206,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--grow-steps", default=None, help="grid of morphology.grow_steps (0 = no growth; default: the base file's)")
     ap.add_argument("--snap", default=None,
                     help="grid of boundary.psi_min, 'off' = no boundary snap (default: the base file's), e.g. off,0.3,0.5")
+    ap.add_argument("--snap-wide", default=None,
+                    help="grid of boundary.min_half_width_px: snap only cracks this wide (default: the base file's), e.g. 0,2,3")
+    ap.add_argument("--snap-band", default=None, help="grid of boundary.band_px for the snap (default: the base file's, at least 1)")
     ap.add_argument("--base", type=Path, default=None, help="other parameters (default: the shipped file)")
     ap.add_argument("--out", type=Path, default=CALIBRATED)
     a = ap.parse_args(argv)
@@ -221,7 +230,9 @@ def main(argv: list[str] | None = None) -> int:
                                  protect_grid=_floats(a.protect_min) if a.protect_min else None,
                                  seed_area_grid=[int(v) for v in _floats(a.seed_min_area)] if a.seed_min_area else None,
                                  grow_grid=[int(v) for v in _floats(a.grow_steps)] if a.grow_steps else None,
-                                 snap_grid=_snaps(a.snap) if a.snap else None)
+                                 snap_grid=_snaps(a.snap) if a.snap else None,
+                                 snap_wide_grid=_floats(a.snap_wide) if a.snap_wide else None,
+                                 snap_band_grid=[int(v) for v in _floats(a.snap_band)] if a.snap_band else None)
         info = {"date": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"), "data": str(a.data or "every dataset of the split"),
                 "split": str(a.split), "training_images": n_train, "seeds": a.seeds,
                 "grid_k1": a.k1, "grid_k2": a.k2,
@@ -230,7 +241,9 @@ def main(argv: list[str] | None = None) -> int:
                 "grid_ridge_min": a.ridge_min or base.morphology.ridge_min,
                 "grid_protect_min": a.protect_min or base.morphology.protect_min,
                 "grid_grow_steps": a.grow_steps or base.morphology.grow_steps,
-                "grid_snap": a.snap or (base.boundary.psi_min if base.boundary.band_px else "off"), "objective": "mean of exact F1 and 2-px F1, pooled per dataset, averaged over datasets",
+                "grid_snap": a.snap or (base.boundary.psi_min if base.boundary.band_px else "off"),
+                "grid_snap_wide": a.snap_wide or base.boundary.min_half_width_px, "grid_snap_band": a.snap_band or base.boundary.band_px,
+                "objective": "mean of exact F1 and 2-px F1, pooled per dataset, averaged over datasets",
                 **{f"train_{k}": v for k, v in scores.items()}, "seconds": round(time.perf_counter() - t0, 1)}
         write_calibrated(a.out, best, info)
     except (RoverError, KeyError) as e:
@@ -239,7 +252,8 @@ def main(argv: list[str] | None = None) -> int:
     m = best.morphology
     print(f"calibrate_hfr: seeds.min_area_px {best.seeds.min_area_px} k1 {m.k1} k2 {m.k2} max_entropy_bits {m.max_entropy_bits} ridge_min {m.ridge_min} "
           f"protect_min {m.protect_min} grow_steps {m.grow_steps} snap "
-          f"{best.boundary.psi_min if best.boundary.band_px else 'off'} {scores} -> {a.out}")
+          f"{best.boundary.psi_min if best.boundary.band_px else 'off'} band {best.boundary.band_px} "
+          f"from half width {best.boundary.min_half_width_px:g} {scores} -> {a.out}")
     return 0
 
 
