@@ -86,3 +86,22 @@ def test_the_shipped_int8_model_loads_with_its_own_decode_settings():
         a = instances_to_mask(fm.predict(img), img.shape[:2]) > 0
         b = instances_to_mask(im.predict(img), img.shape[:2]) > 0
         assert (a & b).sum() / max(1, (a | b).sum()) > 0.6
+
+
+def test_the_int8_ranges_are_calibrated_on_the_inputs_predict_feeds(tmp_path):
+    # a dark photo: the shipped decode settings' normalisation brightens it before the network,
+    # so the calibration must see it brightened too, not as shot
+    img = cv2.imread(str(PHOTOS[0]))
+    dark = np.clip((img.astype(np.float32) / 255.0) ** 2.2 * 255.0, 0, 255).astype(np.uint8)
+    path = tmp_path / "dark.png"
+    cv2.imwrite(str(path), dark)
+    model = YoloSegModel(resolve_model(None))
+    try:
+        assert model.photometric is not None
+        blob = qd.calibration_blobs(model, [path])[0]
+        fed = qd.input_blob(model.model_input(dark)[0])
+        as_shot = qd.input_blob(model.letterbox(dark)[0])
+    finally:
+        model.close()
+    assert np.array_equal(blob, fed)
+    assert blob.mean() > as_shot.mean() + 0.05

@@ -34,7 +34,7 @@ import numpy as np
 
 from core.errors import ModelError, RoverError
 from vision.datasplit import labelled_pairs, load_split
-from vision.detector_calibration import file_sha256, load_decode_settings, save_decode_settings
+from vision.detector_calibration import file_sha256, load_decode_settings, save_decode_settings, settings_path
 from vision.model_files import resolve_model
 from vision.scoring import read_image
 from vision.yolo_seg import YoloSegModel, input_blob
@@ -55,11 +55,12 @@ def training_photos(split_path: Path, count: int, seed: int = 0) -> list[Path]:
 
 
 def calibration_blobs(model: YoloSegModel, photos: list[Path]) -> list[np.ndarray]:
-    """The photos letterboxed as float model inputs (RGB, 0-1)."""
+    """The photos as the float model's inputs (RGB, 0-1): normalised by its decode settings'
+    photometric targets, when it has them, and letterboxed, as ``predict`` feeds them."""
     import cv2
     blobs = []
     for path in photos:
-        blobs.append(input_blob(model.letterbox(read_image(path, cv2.IMREAD_COLOR))[0]))
+        blobs.append(input_blob(model.model_input(read_image(path, cv2.IMREAD_COLOR))[0]))
     return blobs
 
 
@@ -132,7 +133,8 @@ def quantize(model_path: Path, out: Path, photos: list[Path], keep_float: str = 
 
     if not photos:
         raise ModelError("no calibration photos")
-    float_model = YoloSegModel(model_path, calibrated=False)
+    # with its decode settings, when it has them: the INT8 ranges are those of the normalised inputs
+    float_model = YoloSegModel(model_path, calibrated=settings_path(resolve_model(model_path)).is_file())
     blobs = calibration_blobs(float_model, photos)
     input_name = float_model.input_name
     float_model.close()

@@ -169,6 +169,13 @@ class YoloSegModel:
         out[pad_y:pad_y + nh, pad_x:pad_x + nw] = resized
         return out, scale, pad_x, pad_y
 
+    def model_input(self, image_bgr: np.ndarray, valid: np.ndarray | None = None) -> tuple[np.ndarray, float, int, int]:
+        """What the network sees of a photo: normalised (``photometric``) and letterboxed;
+        (img, scale, pad_x, pad_y) as :meth:`letterbox`. The INT8 calibration feeds the same."""
+        if self.photometric is not None:     # this camera's colour and exposure -> the training photos'
+            image_bgr = normalize(image_bgr, self.photometric, valid)
+        return self.letterbox(image_bgr)
+
     def predict(self, image_bgr: np.ndarray, valid: np.ndarray | None = None) -> list[Instance]:
         """Instances in ``image_bgr``; ``valid``: its road pixels (the rest is no-data fill), for
         the input normalisation's statistics."""
@@ -176,9 +183,7 @@ class YoloSegModel:
             raise VisionError(f"expected an H x W x 3 uint8 BGR image, got "
                               f"{None if image_bgr is None else (image_bgr.shape, image_bgr.dtype)}")
         h, w = image_bgr.shape[:2]
-        if self.photometric is not None:     # this camera's colour and exposure -> the training photos'
-            image_bgr = normalize(image_bgr, self.photometric, valid)
-        lb, scale, pad_x, pad_y = self.letterbox(image_bgr)
+        lb, scale, pad_x, pad_y = self.model_input(image_bgr, valid)
         out0, out1 = self._run(lb)
         pred = out0[0].T                                 # (N, 4 + nc + 32)
         scores_all = pred[:, 4:4 + self.num_classes]
