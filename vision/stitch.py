@@ -48,6 +48,11 @@ FINE_FEATURES = 2000
 FINE_RADIUS_PX = 10.0
 FINE_LINK_POINTS = 400          # the fine link's pairs kept for the bundle adjustment (others keep 60)
 FINE_LINK_WEIGHT = 1.0 / 0.57   # its keypoints are located ~register_scale / FINE_SCALE as noisily
+# weak texture (a keyframe link with < 3 * min_inliers keypoint inliers): the few low-contrast
+# keypoints are located to ~1 px and their links carry 1-2 mrad of rotation error each; the dense
+# matcher over the whole overlap carries 0.2-0.4 mrad up to ~0.2 m (bench/RESULTS.md, session 7), so
+# such frames link densely to the keyframe, which moves on only at this share of the footprint
+WEAK_KEYFRAME_TRAVEL = 0.4
 DebugHook = Callable[[str, int, np.ndarray], None]     # (stage, frame index, image)
 
 
@@ -127,7 +132,8 @@ class Stitcher:
         self.registrar = Registrar(RegisterParams(
             scale=cfg.register_scale, n_features=cfg.sift_features, min_inliers=cfg.min_inliers,
             search_radius_px=max(20.0, 1.6 * cfg.max_disagreement_mm * px_per_mm),
-            max_disagreement_px=cfg.max_disagreement_mm * px_per_mm))
+            max_disagreement_px=cfg.max_disagreement_mm * px_per_mm,
+            dense_scale=min(DenseParams.scale, cfg.register_scale)))
         self.mount = MountModel(camera, self.rect)
         self.mount_prior = MountPrior()
         self.fine = Registrar(RegisterParams(
@@ -154,7 +160,10 @@ class Stitcher:
         self._odo_prev: float | None = None    # odometry of the previous frame (measured motion)
         self._footprint_m = self.rect.footprint.x_far_m - self.rect.footprint.x_near_m
         self._keyframe_travel_m = self._footprint_m * (1.0 - KEYFRAME_MIN_OVERLAP)
-        self._dense_params = DenseParams(max_disagreement_px=WIDE_SEARCH * cfg.max_disagreement_mm * px_per_mm)
+        dense_scale = min(DenseParams.scale, cfg.register_scale)      # a view reduced from the keypoints' one
+        self._dense_params = DenseParams(scale=dense_scale, max_disagreement_px=WIDE_SEARCH * cfg.max_disagreement_mm * px_per_mm)
+        self._weak_params = DenseParams(scale=dense_scale, max_disagreement_px=cfg.max_disagreement_mm * px_per_mm)
+        self._weak_travel_m = self._footprint_m * WEAK_KEYFRAME_TRAVEL
         self.rungs = {k: 0 for k in ("first",) + RUNGS + ("skipped",)}
         self.last_registration = None
         self._last_t_ns: int | None = None
@@ -311,9 +320,19 @@ class Stitcher:
             # few keypoint inliers: the overlap is getting thin, move on; a frame the lighting-robust
             # or dense rung had to place is a poor reference: the good keyframe stays while in view
             weak = rung in ("keyframe", "previous") and inliers < 3 * self.cfg.min_inliers
+            weak_dense = False
+            if weak and travelled <= self._weak_travel_m:
+                # weak texture: promoting every such frame made 0.05 m links of 1-2 mrad each;
+                # link it densely to the keyframe and move the keyframe on only when that runs out
+                d = self._dense_link(feats, kf, np.linalg.inv(kf.H) @ r.H @ T)
+                if d is not None:
+                    reason = note + f"weak texture ({inliers} keypoint inliers): dense link to keyframe {kf.index}" + \
+                        (f" after {why}" if why else "")
+                    rung, r, T, inliers, src, dst = "dense", kf, d.rigid, len(d.src), d.src, d.dst
+                    weak, weak_dense = travelled + step > self._weak_travel_m, True
             promote = (travelled >= self.cfg.keyframe_m or travelled + step > self._keyframe_travel_m or weak
                        or self._overlap(kf, odo_m) < MIN_REGISTER_OVERLAP)
-            if promote and r.fine is not None and (fine := self._fine(gray)) is not None:
+            if promote and not weak_dense and r.fine is not None and (fine := self._fine(gray)) is not None:
                 fr = self.fine.register(fine, r.fine, T, self.centre_px)
                 if fr.ok:
                     T, inliers, src, dst = fr.rigid, fr.inliers, fr.src, fr.dst
@@ -355,6 +374,14 @@ class Stitcher:
         self._last = new
         return Placement(index, t_ns, paint, inliers=inliers, fallback=fallback, reason=reason, rung=rung,
                          pose=H, pitch_rad=pitch, height_m=height)
+
+    def _dense_link(self, feats: Features, kf: _Ref, predicted: np.ndarray):
+        """The dense matcher's motion new -> keyframe near ``predicted`` (the keypoint link), or None."""
+        dn, do = self.registrar.dense_view(feats), self.registrar.dense_view(kf.features)
+        if dn is None or do is None:
+            return None
+        d = register_dense(dn, do, predicted, self.centre_px, self._weak_params)
+        return d if d.ok else None
 
     def _fine(self, gray: np.ndarray | None) -> Features | None:
         """Finer keypoints of a keyframe (StitchConfig.fine_keyframe_link), else None."""

@@ -20,7 +20,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class DenseParams:
-    scale: float = 0.25               # images are this share of the full BEV
+    scale: float = 0.4                # images are this share of the full BEV (0.25: 1.5-2x the rotation noise)
     min_overlap: float = 0.25         # of the older view's area
     min_correlation: float = 0.45     # ECC's normalised correlation at convergence
     max_disagreement_px: float = 60.0 # full-resolution px at the footprint centre

@@ -1,0 +1,58 @@
+"""Weak texture (issue 12): frames whose keypoint link is weak are linked densely to the keyframe,
+which moves on only when that link's overlap runs out, instead of every frame becoming a keyframe
+(0.05 m links of 1-2 mrad each, integrated into the heading)."""
+import csv
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.sim.conditions import Conditions
+from rover.config import RoverConfig
+from vision.cli import stitch_bundle
+
+DIST_M = 2.5
+
+
+@pytest.fixture(scope="module")
+def smooth_bundle(tmp_path_factory):
+    """A run over a fresh, smooth surface (20 % of the texture's contrast) from start to end."""
+    from drivers.sim.offline import render_bundle
+    cfg = RoverConfig()
+    cfg.sim.road.length_m = DIST_M + 4
+    cond = Conditions("smooth", low_texture=((-5.0, DIST_M + 5.0),))
+    b = Path(render_bundle(cfg, tmp_path_factory.mktemp("smooth"), DIST_M, conditions=cond))
+    stitch_bundle(b)
+    return b
+
+
+def _rows(path):
+    with path.open() as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_weak_frames_link_densely_to_a_keyframe_that_moves_on_by_overlap(smooth_bundle):
+    rows = _rows(smooth_bundle / "strip" / "placements.csv")[1:]
+    dense = [r for r in rows if "dense link to keyframe" in r["reason"]]
+    assert len(dense) >= 0.6 * len(rows), [(r["rung"], r["inliers"], r["reason"]) for r in rows[:10]]
+    assert all(r["rung"] == "dense" for r in dense)
+    refs = sorted({int(re.search(r"dense link to keyframe (\d+)", r["reason"]).group(1)) for r in dense})
+    # keyframes 3-4 frames (0.15-0.2 m) apart, not every frame (the old code: one per frame)
+    assert len(refs) <= len(rows) / 2.5, refs
+    assert np.median(np.diff(refs)) >= 3
+
+
+def test_weak_texture_heading_stays_within_a_milliradian(smooth_bundle):
+    """Heading of every placed frame against the simulator's truth (the chain's rotation noise)."""
+    truth = {int(r["t_ns"]): float(r["heading_rad"]) for r in _rows(smooth_bundle / "sim" / "frames.csv")}
+    rows = _rows(smooth_bundle / "strip" / "placements.csv")
+    ang = np.array([math.atan2(float(r["h10"]), float(r["h00"])) for r in rows])
+    head = np.array([truth[int(r["t_ns"])] for r in rows])
+    # BEV y grows to the right: a heading increase is a negative rotation of the BEV in the strip
+    err = (ang - ang[0]) + (head - head[0])
+    # the keyframe chain's heading, not a single leaf frame's link (one of 62 keypoints had 2.6 mrad);
+    # every frame a keyframe: median 5.2 mrad, the last ten 7.2 mrad; dense links: 0.56 and 0.5
+    assert np.median(np.abs(err)) < 1.5e-3, np.round(1e3 * err, 2)
+    assert abs(float(np.mean(err[-10:]))) < 2e-3, np.round(1e3 * err, 2)
