@@ -41,6 +41,24 @@ def test_merge_instances_weights_confidence_and_drops_low_ones():
     assert seed.sum() == 25
 
 
+
+def test_a_groups_box_does_not_outvote_a_separate_crack_inside_it():
+    # a tiled detector's merged group: a long crack along the top of a wide box, and a separate,
+    # less confident crack in the box's far corner that no member of the group looked at
+    group = np.zeros((60, 200), bool)
+    group[2:5, :] = True
+    other = Instance(150, 40, np.ones((15, 4), bool), 0.62)
+    insts = [Instance(0, 0, group, 0.67), other]
+    box, _ = merge_instances(insts, (60, 200), SeedParams(min_area_px=0))
+    assert not box[45, 151]                       # 0.62 * 0.62 / 1.29 = 0.30: under the floor
+    near, conf = merge_instances(insts, (60, 200), SeedParams(min_area_px=0, support_px=16))
+    assert near[45, 151] and conf[45, 151] == pytest.approx(0.62)
+    assert (near[2:5, :] == box[2:5, :]).all()     # the group's own crack is as before
+    # beside its own mask the group still votes: a duplicate of its crack one row wider is thinned
+    wider = Instance(0, 0, np.pad(np.ones((4, 200), bool), ((2, 54), (0, 0))), 0.35)
+    seed, _ = merge_instances([Instance(0, 0, group, 0.67), wider], (60, 200), SeedParams(min_area_px=0, support_px=16))
+    assert seed[3, 50] and not seed[5, 50]
+
 def test_windows_move_toward_the_crack_boundary():
     img, truth = scene()
     seed = np.roll(truth, 6, axis=0)                           # seed 6 px below the crack

@@ -3,6 +3,10 @@
 Instances are merged by confidence-weighted aggregation: a pixel is a seed when the
 confidence-weighted share of the instances covering it, times their best confidence,
 reaches ``min_confidence`` (0.3, the method's value). Instances below it never seed.
+An instance covers its box, or with ``support_px`` only the part of its box within that many
+pixels of its own mask: a tiled detector's merged group of a long crack can span a whole strip
+window, and its box then out-votes a separate crack beside it (a 0.62 crack inside a 0.67
+group's box reads 0.30, under the floor) although no member of the group looked there.
 When the detector gives its mask probability, :func:`probability_map` merges it too (the
 most probable answer at each pixel): the refinement uses it to tell the pixels the detector
 is sure of from those it is not.
@@ -22,6 +26,8 @@ from core.configschema import opt
 class SeedParams:
     min_confidence: float = opt(0.3, min=0.0, max=1.0, help="instances below this confidence never seed")
     min_area_px: int = opt(12, min=0, max=100000, help="seed components smaller than this are dropped")
+    support_px: int = opt(0, min=0, max=1000,
+                          help="an instance votes only within this many px of its own mask (0: its whole box)")
 
 
 @dataclass
@@ -54,8 +60,14 @@ def merge_instances(instances: Iterable[Instance], shape: tuple[int, int],
         if y1 <= y0 or x1 <= x0:
             continue
         crop = m[y0 - inst.y0: y1 - inst.y0, x0 - inst.x0: x1 - inst.x0]
-        weighted[y0:y1, x0:x1] += c * crop
-        weight[y0:y1, x0:x1] += c
+        if params.support_px > 0:
+            k = 2 * params.support_px + 1
+            near = cv2.dilate((crop >= 0.5).astype(np.uint8), np.ones((k, k), np.uint8)).astype(np.float32)
+            weighted[y0:y1, x0:x1] += c * crop * near
+            weight[y0:y1, x0:x1] += c * near
+        else:
+            weighted[y0:y1, x0:x1] += c * crop
+            weight[y0:y1, x0:x1] += c
         best[y0:y1, x0:x1] = np.maximum(best[y0:y1, x0:x1], c * (crop >= 0.5))
     share = np.divide(weighted, weight, out=np.zeros_like(weighted), where=weight > 0)
     conf = share * best
