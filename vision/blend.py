@@ -81,7 +81,8 @@ class FrontierBlender:
                                      borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
         old, covered = self.store.read_region(u0, v0, u1, v1)
         if covered.any():
-            d = cv2.distanceTransform(covered.astype(np.uint8), cv2.DIST_L2, 3)
+            # a window covered to its border has no zero pixel: the transform then reads ~1e38, whose square overflows
+            d = np.minimum(cv2.distanceTransform(covered.astype(np.uint8), cv2.DIST_L2, 3), 1e4)
             alpha = np.where(covered, np.exp(-(d * d) / (2 * self.params.sigma_px ** 2)), 1.0).astype(np.float32)
         else:
             alpha = np.ones(covered.shape, np.float32)
