@@ -204,7 +204,7 @@ def condition_bundle(work: Path, length_m: float, cond, gyro: bool = False) -> P
 
 
 def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: bool = False,
-                       fine_link: bool = False) -> dict:
+                       fine_link: bool = False, gyro_fusion: bool = True) -> dict:
     """Stitch one conditions bundle as `rover stitch` does and score it against the simulator's truth."""
     import csv
     import cv2
@@ -227,18 +227,21 @@ def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: b
                else np.zeros(len(frames)))
     out = bundle.parent / out_name
     out.mkdir(exist_ok=True)
-    times = []
+    times, cpu = [], []
     cfg = RoverConfig().vision.stitch
     if new_chain:                     # the opt-in chain of issue 12 (baseline trees lack the keys)
         cfg.mount_solve = cfg.fine_keyframe_link = True
     if fine_link:                     # the finer keyframe link alone
         cfg.fine_keyframe_link = True
-    with Stitcher(cfg, cam, out) as st:
+    # a bundle with the simulated gyro's pose.csv: the stitcher fuses its rotation (vision.stitch, GYRO_*)
+    gyro_kw = {"gyro_sigma_rad": RoverConfig().pose.sim_imu_noise_rad} if pose is not None and gyro_fusion else {}
+    with Stitcher(cfg, cam, out, **gyro_kw) as st:
         for k, rec in enumerate(frames):
             img = rd.read_image(rec)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             st.add(rec.index, rec.t_ns, img, float(odo[k]), float(heading[k]))
             times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
     with (out / "strip" / "placements.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     rungs: dict[str, int] = {}
@@ -264,6 +267,9 @@ def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: b
             "max_jump_mm": 1000.0 * float(jump.max()),
             "err_at_2m_mm": 1000.0 * float(pos_err[k2]), "along_err_at_2m_mm": 1000.0 * float(err[k2, 0]),
             "ms_per_frame_median": 1000.0 * float(np.median(times[1:])), "distance_m": float(dist[-1]),
+            # CPU time of the process (all its threads) per add: on a loaded machine the wall clock
+            # includes the time the process waited for a core
+            "cpu_ms_per_frame_median": 1000.0 * float(np.median(cpu[1:])),
             "load_avg_1min": os.getloadavg()[0]}
 
 
@@ -275,12 +281,13 @@ def run_conditions(args) -> dict:
         raise SystemExit(f"--rows: unknown row(s) {sorted(set(args.rows) - set(known))}; known: {known}")
     results = {}
     hdr = (f"| row | frames | by image | rungs (kf/prev/wide/dense/odo) | end drift | max pos err | "
-           f"max jump | err @2 m | ms/frame | max lateral |")
-    print(hdr + "\n" + "|---" * 10 + "|", flush=True)
+           f"max jump | err @2 m | ms/frame | max lateral | cpu ms/frame |")
+    print(hdr + "\n" + "|---" * 11 + "|", flush=True)
     for c in rows:
         b = condition_bundle(args.work, args.length, c, args.gyro)
         extra = (["--baseline-tree", str(args.baseline_tree)] if args.baseline_tree else []) + \
-            (["--new-chain"] if args.new_chain else []) + (["--fine-link"] if args.fine_link else [])
+            (["--new-chain"] if args.new_chain else []) + (["--fine-link"] if args.fine_link else []) + \
+            (["--no-gyro-fusion"] if args.no_gyro_fusion else [])
         r = run_child(["--what", "conditions", "--bundle", str(b)] + extra)
         results[c.name] = r
         if "rungs" not in r:
@@ -292,9 +299,10 @@ def run_conditions(args) -> dict:
             rung_s = f"image {g['image']}, odo {g.get('odometry', 0)}"
         print(f"| {c.name} | {r['frames']} | {r['by_image_pct']:.1f} % | {rung_s} | {r['end_drift_pct']:.3f} % | "
               f"{r['max_pos_err_mm']:.1f} mm | {r['max_jump_mm']:.1f} mm | {r['err_at_2m_mm']:.1f} mm | "
-              f"{r['ms_per_frame_median']:.1f} | {r.get('max_lateral_err_mm', float('nan')):.1f} mm |", flush=True)
+              f"{r['ms_per_frame_median']:.1f} | {r.get('max_lateral_err_mm', float('nan')):.1f} mm | "
+              f"{r.get('cpu_ms_per_frame_median', float('nan')):.1f} |", flush=True)
     tag = ("baseline" if args.baseline_tree else "ours") + ("_gyro" if args.gyro else "") + ("_new" if args.new_chain else "") + \
-        ("_fine" if args.fine_link else "")
+        ("_fine" if args.fine_link else "") + ("_nofusion" if args.no_gyro_fusion else "")
     (args.work / f"conditions_{args.length:g}m_{tag}.json").write_text(json.dumps(results, indent=1))
     return results
 
@@ -307,8 +315,10 @@ def child(args) -> None:
     if args.what == "conditions":
         # its own output folder: a baseline run may go on beside ours on the same bundles
         name = "bench_strip_baseline" if args.baseline_tree else \
-            "bench_strip" + ("_new" if args.new_chain else "") + ("_fine" if args.fine_link else "")
-        r = measure_conditions(bundle, name, args.new_chain, args.fine_link)
+            "bench_strip" + ("_new" if args.new_chain else "") + ("_fine" if args.fine_link else "") + \
+            ("_nofusion" if args.no_gyro_fusion else "")
+        r = measure_conditions(bundle, name, args.new_chain, args.fine_link, not args.no_gyro_fusion) \
+            if not args.baseline_tree else measure_conditions(bundle, name, args.new_chain, args.fine_link, False)
     elif args.what == "ours":
         r = measure_ours(bundle, args.localise)
     else:
@@ -349,6 +359,8 @@ def main() -> None:
     ap.add_argument("--fine-link", action="store_true",
                     help="--conditions: stitch.fine_keyframe_link on (the mount solve stays off)")
     ap.add_argument("--gyro", action="store_true", help="--conditions: bundles with the simulated gyro's pose.csv")
+    ap.add_argument("--no-gyro-fusion", action="store_true",
+                    help="--conditions --gyro: the gyro feeds the registration's prediction only (as before the fusion)")
     args = ap.parse_args()
     if args.child:
         child(args)

@@ -74,3 +74,30 @@ def test_an_along_track_step_does_not_turn_the_keyframe():
     out = adjust_window([t.copy() for t in true], np.arange(10) * 0.1, links, 0.05, pivot_px=(264.5, 400.5))
     turn = [math.atan2(o[1, 0], o[0, 0]) for o in out]
     assert max(abs(t) for t in turn[6:]) < 5e-6, turn          # pivot (0, 0): 2.1e-5
+
+
+def test_a_gyro_rotation_prior_pulls_a_biased_link_towards_the_gyro():
+    # two keyframes 0 and 3, frames between registered to keyframe 0; the keyframe link's points
+    # carry a rotation error of 1 mrad; the gyro says the true rotation. With the gyro weight equal
+    # to the link's own rotation information, the error about halves; without the prior it stays
+    rng = np.random.default_rng(5)
+    true = [pose_to_matrix(np.array([0.0, 50.0 * k, 0.0])) for k in range(4)]
+    err = pose_to_matrix(np.array([1e-3, 0.0, 0.0]))
+    links = []
+    for i in (1, 2, 3):
+        d = 50.0 * i
+        a = np.c_[rng.uniform(0, 529 - d, 60), rng.uniform(0, 801, 60)]
+        T = np.linalg.inv(true[0]) @ true[i] @ (err if i == 3 else np.eye(3))
+        b = (np.c_[a, np.ones(len(a))] @ T.T)[:, :2]
+        links.append(Link(i, 0, a, b))
+    start = [t.copy() for t in true]
+    start[3] = true[3] @ err
+    plain = adjust_window([s.copy() for s in start], np.arange(4) * 0.1, links, 0.0)
+    assert math.atan2(plain[3][1, 0], plain[3][0, 0]) == pytest.approx(1e-3, abs=2e-5)
+    # the link's rotation information: sum of squared lever arms about the points' centre
+    a = links[2].src
+    lever = math.sqrt(((a - a.mean(0)) ** 2).sum())
+    out = adjust_window([s.copy() for s in start], np.arange(4) * 0.1, links, 0.0,
+                        rot_priors=[(3, 0, 0.0, lever)])
+    turn = math.atan2(out[3][1, 0], out[3][0, 0])
+    assert turn == pytest.approx(0.5e-3, abs=0.1e-3), turn

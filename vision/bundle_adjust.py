@@ -9,6 +9,11 @@ arm), which damps single bad registrations without ever dominating good ones.
 :func:`adjust_window_mounts` also solves each frame's mount pitch and height (vision.mount):
 a link's points move by the flows of both frames, and a zero-mean prior on every frame keeps
 them from walking along the chain (only differences between frames are well seen).
+
+``rot_priors`` (both functions): rows (i, j, dtheta, weight) that pull the rotation of frame i
+relative to frame j towards ``dtheta`` (a gyro's rotation between the two frames), residual
+``weight * (theta_i - theta_j - dtheta)`` in the links' px units (weight = point sigma px / prior
+sigma rad).
 """
 from __future__ import annotations
 
@@ -39,25 +44,26 @@ def matrix_to_pose(M: np.ndarray) -> np.ndarray:
 
 def adjust_window(poses: list[np.ndarray], times_s: np.ndarray, links: list[Link], smoothness: float,
                   lever_px: float = 300.0, iterations: int = 3,
-                  pivot_px: tuple[float, float] = (0.0, 0.0)) -> list[np.ndarray]:
+                  pivot_px: tuple[float, float] = (0.0, 0.0), rot_priors=None) -> list[np.ndarray]:
     """Refined 3x3 poses; ``poses[0]`` stays fixed. ``pivot_px``: the BEV point whose motion the
     smoothness term keeps steady (the footprint centre; (0, 0) = the pose's own translation)."""
-    return _solve(poses, times_s, links, smoothness, lever_px, iterations, None, (0.0, 0.0), pivot_px)[0]
+    return _solve(poses, times_s, links, smoothness, lever_px, iterations, None, (0.0, 0.0), pivot_px, rot_priors)[0]
 
 
 def adjust_window_mounts(poses: list[np.ndarray], mounts: np.ndarray, times_s: np.ndarray, links: list[Link],
                          smoothness: float, mount_weights: tuple[float, float], lever_px: float = 300.0,
-                         iterations: int = 3, pivot_px: tuple[float, float] = (0.0, 0.0)
+                         iterations: int = 3, pivot_px: tuple[float, float] = (0.0, 0.0), rot_priors=None
                          ) -> tuple[list[np.ndarray], np.ndarray]:
     """Refined poses and (n, 2) mounts (pitch rad, height m); links carry their flows.
 
     ``mount_weights``: prior rows' weights (keypoint px noise / mount sigma) of pitch and height.
     """
     return _solve(poses, times_s, links, smoothness, lever_px, iterations, np.array(mounts, dtype=np.float64),
-                  mount_weights, pivot_px)
+                  mount_weights, pivot_px, rot_priors)
 
 
-def _solve(poses, times_s, links, smoothness, lever_px, iterations, mounts, mount_weights, pivot_px=(0.0, 0.0)):
+def _solve(poses, times_s, links, smoothness, lever_px, iterations, mounts, mount_weights, pivot_px=(0.0, 0.0),
+           rot_priors=None):
     n = len(poses)
     if n < 2 or not links:
         return poses, mounts
@@ -111,6 +117,14 @@ def _solve(poses, times_s, links, smoothness, lever_px, iterations, mounts, moun
                 r += c * w * np.array([lever_px * x[m, 0], cs * q[0] - sn * q[1] + x[m, 1], sn * q[0] + cs * q[1] + x[m, 2]])
                 J[:, d * m:d * m + 3] = c * w * np.array([[lever_px, 0.0, 0.0], [-sn * q[0] - cs * q[1], 1.0, 0.0],
                                                           [cs * q[0] - sn * q[1], 0.0, 1.0]])
+            rows_J.append(J)
+            rows_r.append(r)
+        if rot_priors:                            # rotation between two frames (a gyro)
+            J = np.zeros((len(rot_priors), d * n))
+            r = np.zeros(len(rot_priors))
+            for m, (i, j, dth, wt) in enumerate(rot_priors):
+                J[m, d * i], J[m, d * j] = wt, -wt
+                r[m] = wt * (x[i, 0] - x[j, 0] - dth)
             rows_J.append(J)
             rows_r.append(r)
         if d == 5:                                # zero-mean mount prior on every frame

@@ -53,6 +53,13 @@ FINE_LINK_WEIGHT = 1.0 / 0.57   # its keypoints are located ~register_scale / FI
 # matcher over the whole overlap carries 0.2-0.4 mrad up to ~0.2 m (bench/RESULTS.md, session 7), so
 # such frames link densely to the keyframe, which moves on only at this share of the footprint
 WEAK_KEYFRAME_TRAVEL = 0.4
+# a gyro (the heading passed to add, with Stitcher(gyro_sigma_rad=...)): its rotation between the two
+# frames of every link is a prior on that link's rotation in the windowed adjustment. Not its absolute
+# heading: a gyro's bias (1-2e-4 rad/s in the simulator, walking) makes that drift by tens of mrad;
+# the bias is estimated as the slope of gyro - chain heading over the last GYRO_BIAS_WINDOW_S of
+# adjusted frames, and no prior is used before GYRO_MIN_HISTORY_S of them
+GYRO_BIAS_WINDOW_S = 80.0
+GYRO_MIN_HISTORY_S = 10.0
 DebugHook = Callable[[str, int, np.ndarray], None]     # (stage, frame index, image)
 
 
@@ -94,6 +101,16 @@ class _Win:
     links: list = field(default_factory=list)    # (older index, src, dst, flows at src, flows at dst, weight)
     pitch_rad: float = 0.0                       # mount estimate (vision.mount), refined by the adjustment
     height_m: float = 0.0
+    gyro_rad: float | None = None                # the gyro's heading (unwrapped, in strip rotation sense)
+
+
+def gyro_bias(hist) -> float | None:
+    """Rate (rad/s) of gyro minus chain heading over ``hist`` [(t_s, gyro, chain), ...], or None
+    when it spans less than GYRO_MIN_HISTORY_S."""
+    if len(hist) < 3 or hist[-1][0] - hist[0][0] < GYRO_MIN_HISTORY_S:
+        return None
+    a = np.asarray(hist, dtype=np.float64)
+    return float(np.polyfit(a[:, 0] - a[0, 0], a[:, 1] - a[:, 2], 1)[0])
 
 
 def quality_problem(gray: np.ndarray) -> str:
@@ -123,7 +140,10 @@ class Stitcher:
     def __init__(self, cfg: StitchConfig, camera: CameraModel, bundle_dir: str | Path,
                  on_stretch: Callable[[StripStretch], None] | None = None,
                  on_seam: Callable[[Placement], None] | None = None,
-                 debug: DebugHook | None = None, strip_dirname: str = STRIP_DIR):
+                 debug: DebugHook | None = None, strip_dirname: str = STRIP_DIR,
+                 gyro_sigma_rad: float | None = None):
+        """``gyro_sigma_rad``: the heading passed to :meth:`add` is a gyro's, with this white noise
+        per reading; its rotation between frames is then fused in the adjustment (None: not a gyro)."""
         self.cfg = cfg
         self.camera = camera
         self.rect = Rectifier(camera, cfg.mm_per_px, cfg.footprint_far_m, cfg.half_width_m)
@@ -172,6 +192,15 @@ class Stitcher:
         self._sharp = deque(maxlen=30)
         self._resid = deque(maxlen=30)
         self._window: deque[_Win] = deque(maxlen=cfg.ba_window)
+        self._gyro_sigma = gyro_sigma_rad
+        self._gyro_raw: float | None = None                 # last heading given (wrapped)
+        self._gyro_now = 0.0                                 # unwrapped, in the strip's rotation sense
+        self._gyro_hist: deque = deque()                     # (t_s, gyro, chain heading) of adjusted frames
+        self._chain_last: float | None = None
+        # the strip's rotation sense against the heading's (the BEV's v axis points to the right)
+        R = self.rect.ground_to_bev @ np.array([[math.cos(1e-3), -math.sin(1e-3), 0], [math.sin(1e-3), math.cos(1e-3), 0],
+                                                [0, 0, 1.0]]) @ self.rect.bev_to_ground
+        self._gyro_sign = 1.0 if math.atan2(R[1, 0], R[0, 0]) > 0 else -1.0
         self._traj: list[tuple[int, int, float, float]] = []   # index, t_ns, u, v (strip px)
         self._odo_first: float | None = None
         self._odo_last = 0.0
@@ -207,6 +236,10 @@ class Stitcher:
         if self._last_index is not None and index != self._last_index + 1:
             note += f"gap of {index - self._last_index - 1} frame(s) before this one; "
         self._last_t_ns, self._last_index = t_ns, index
+        if self._gyro_sigma is not None:
+            step = 0.0 if self._gyro_raw is None else (heading_rad - self._gyro_raw + math.pi) % (2 * math.pi) - math.pi
+            self._gyro_raw = heading_rad
+            self._gyro_now += self._gyro_sign * step
         if self._odo_first is None:
             self._odo_first = odo_distance_m
         self._odo_last = odo_distance_m
@@ -261,7 +294,7 @@ class Stitcher:
                                  rung="skipped")
             H = self.H0.copy()
             self._ref = self._last = self._good = _Ref(index, t_ns, odo_m, heading_rad, H, feats, fine=self._fine(gray))
-            self._window.append(_Win(index, t_ns * 1e-9, H))
+            self._window.append(_Win(index, t_ns * 1e-9, H, gyro_rad=self._gyro_now if self._gyro_sigma else None))
             return Placement(index, t_ns, H, inliers=len(feats.xy), rung="first")
         # the frames to register to, best first: the keyframe, the newest image-registered frame,
         # and only when neither is in view (a gap longer than the footprint) the newest frame at all
@@ -348,7 +381,8 @@ class Stitcher:
         H = r.H @ T
         H /= H[2, 2]
         paint = H @ self.mount.correction(pitch, height) if (pitch or height) else H
-        win = _Win(index, t_ns * 1e-9, H, pitch_rad=pitch, height_m=height)
+        win = _Win(index, t_ns * 1e-9, H, pitch_rad=pitch, height_m=height,
+                   gyro_rad=self._gyro_now if self._gyro_sigma else None)
         if src is not None:
             # the keyframe-to-keyframe link carries the chain's heading: all its pairs, at their
             # precision, so the adjustment refines the leaves without blurring the chain
@@ -425,17 +459,21 @@ class Stitcher:
             return
         mp = self.mount_prior
         times = np.array([w.t_s for w in win])
+        priors = self._gyro_priors(win, links)
         if self.cfg.mount_solve:
             poses, mounts = adjust_window_mounts(
                 [w.H for w in win], np.array([[w.pitch_rad, w.height_m] for w in win]), times, links,
                 self.cfg.ba_smoothness, (mp.point_sigma_px / mp.pitch_sigma_rad, mp.point_sigma_px / mp.height_sigma_m),
-                pivot_px=self.centre_px)
+                pivot_px=self.centre_px, rot_priors=priors)
         else:
-            poses = adjust_window([w.H for w in win], times, links, self.cfg.ba_smoothness, pivot_px=self.centre_px)
+            poses = adjust_window([w.H for w in win], times, links, self.cfg.ba_smoothness, pivot_px=self.centre_px,
+                                  rot_priors=priors)
             mounts = np.zeros((len(win), 2))
         moved = max(float(np.abs(P[:2, 2] - w.H[:2, 2]).max()) for P, w in zip(poses, win))
         if not np.isfinite(moved) or moved > 10.0 or not np.isfinite(mounts).all():
+            self._gyro_history(win[0])
             return          # a correction this large is not a refinement: keep the registrations
+        self._gyro_history(win[0])
         for w, P, m in zip(win, poses, mounts):
             w.H, w.pitch_rad, w.height_m = P, float(m[0]), float(m[1])
         adjusted = {w.index: w for w in win}
@@ -449,6 +487,34 @@ class Stitcher:
             if idx in adjusted:
                 u, v = apply_h(adjusted[idx].H, self.rect.origin_bev[None, :2])[0]
                 self._traj[k] = (idx, t, float(u), float(v))
+
+    def _gyro_priors(self, win: list[_Win], links: list[Link]) -> list | None:
+        """Every link's rotation as the gyro saw it (bias removed), for the adjustment; None without a gyro."""
+        if self._gyro_sigma is None:
+            return None
+        bias = gyro_bias(self._gyro_hist)
+        if bias is None:
+            return None
+        wt = self.mount_prior.point_sigma_px / (math.sqrt(2.0) * self._gyro_sigma)    # a difference of two readings
+        out = []
+        for lk in links:
+            a, b = win[lk.i], win[lk.j]
+            if a.gyro_rad is not None and b.gyro_rad is not None:
+                out.append((lk.i, lk.j, (a.gyro_rad - b.gyro_rad) - bias * (a.t_s - b.t_s), wt))
+        return out or None
+
+    def _gyro_history(self, w: _Win) -> None:
+        """The oldest frame of an adjusted window is held from now on: its gyro and chain heading
+        go into the bias estimate."""
+        if self._gyro_sigma is None or w.gyro_rad is None or (self._gyro_hist and w.t_s <= self._gyro_hist[-1][0]):
+            return
+        th = math.atan2(w.H[1, 0], w.H[0, 0])
+        if self._chain_last is not None:
+            th = self._chain_last + (th - self._chain_last + math.pi) % (2 * math.pi) - math.pi
+        self._chain_last = th
+        self._gyro_hist.append((w.t_s, w.gyro_rad, th))
+        while self._gyro_hist and self._gyro_hist[-1][0] - self._gyro_hist[0][0] > GYRO_BIAS_WINDOW_S:
+            self._gyro_hist.popleft()
 
     def _emit_stretches(self, done_u: int, t_ns: int, final: bool = False) -> None:
         if self.on_stretch is None:
