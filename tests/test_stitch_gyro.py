@@ -21,7 +21,6 @@ def test_gyro_bias_is_the_rate_of_gyro_minus_chain():
     assert gyro_bias(short) is None
 
 
-
 def _drive(tmp_path, gyro_sigma_rad, n=56):
     """A straight simulated drive (0.15 m and 0.5 s between frames, heading wandering a little) fed to
     the stitcher with a gyro whose heading is the truth plus a bias of 2e-4 rad/s and a 3 mrad wiggle
