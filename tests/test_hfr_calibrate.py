@@ -74,10 +74,11 @@ def test_calibration_grids_growth_and_the_boundary_snap(tmp_path):
     assert len([m for m in logs if m.startswith("k1")]) == 4
     assert any("grow 0 snap 0.3" in m for m in logs) and any("grow 40 snap off" in m for m in logs)
     assert best.morphology.grow_steps in (0, 40)
-    assert (best.boundary.band_px, best.boundary.psi_min) in {(0, base.boundary.psi_min), (1, 0.3)}
+    band = max(1, base.boundary.band_px)         # a snap keeps the base file's band (at least 1 px)
+    assert (best.boundary.band_px, best.boundary.psi_min) in {(0, base.boundary.psi_min), (band, 0.3)}
     rc = C.main(["--data", str(data), "--split", str(data / "split.json"), "--seeds", "coarse-truth",
                  "--k1", "0.3", "--k2", "0.5", "--grow-steps", "0", "--snap", "0.4", "--out", str(out)])
     assert rc == 0
     cfg = load_hfr_config(out)
-    assert cfg.morphology.grow_steps == 0 and cfg.boundary.band_px == 1 and cfg.boundary.psi_min == 0.4
+    assert cfg.morphology.grow_steps == 0 and cfg.boundary.band_px == band and cfg.boundary.psi_min == 0.4
     assert "grid_snap: '0.4'" in out.read_text() or "grid_snap: 0.4" in out.read_text()
