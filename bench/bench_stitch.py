@@ -317,8 +317,9 @@ def child(args) -> None:
         name = "bench_strip_baseline" if args.baseline_tree else \
             "bench_strip" + ("_new" if args.new_chain else "") + ("_fine" if args.fine_link else "") + \
             ("_nofusion" if args.no_gyro_fusion else "")
-        r = measure_conditions(bundle, name, args.new_chain, args.fine_link, not args.no_gyro_fusion) \
-            if not args.baseline_tree else measure_conditions(bundle, name, args.new_chain, args.fine_link, False)
+        # a baseline tree's stitcher predates the fusion
+        r = measure_conditions(bundle, name, args.new_chain, args.fine_link,
+                               gyro_fusion=not (args.no_gyro_fusion or args.baseline_tree))
     elif args.what == "ours":
         r = measure_ours(bundle, args.localise)
     else:

@@ -149,11 +149,12 @@ class Stitcher:
         self.rect = Rectifier(camera, cfg.mm_per_px, cfg.footprint_far_m, cfg.half_width_m)
         self.enhance_params = EnhanceParams(cfg.enhance_sigma_px, cfg.enhance_sharpen)
         px_per_mm = 1.0 / cfg.mm_per_px
+        dense_scale = min(DenseParams.scale, cfg.register_scale)      # a view reduced from the keypoints' one
         self.registrar = Registrar(RegisterParams(
             scale=cfg.register_scale, n_features=cfg.sift_features, min_inliers=cfg.min_inliers,
             search_radius_px=max(20.0, 1.6 * cfg.max_disagreement_mm * px_per_mm),
             max_disagreement_px=cfg.max_disagreement_mm * px_per_mm,
-            dense_scale=min(DenseParams.scale, cfg.register_scale)))
+            dense_scale=dense_scale))
         self.mount = MountModel(camera, self.rect)
         self.mount_prior = MountPrior()
         self.fine = Registrar(RegisterParams(
@@ -180,7 +181,6 @@ class Stitcher:
         self._odo_prev: float | None = None    # odometry of the previous frame (measured motion)
         self._footprint_m = self.rect.footprint.x_far_m - self.rect.footprint.x_near_m
         self._keyframe_travel_m = self._footprint_m * (1.0 - KEYFRAME_MIN_OVERLAP)
-        dense_scale = min(DenseParams.scale, cfg.register_scale)      # a view reduced from the keypoints' one
         self._dense_params = DenseParams(scale=dense_scale, max_disagreement_px=WIDE_SEARCH * cfg.max_disagreement_mm * px_per_mm)
         self._weak_params = DenseParams(scale=dense_scale, max_disagreement_px=cfg.max_disagreement_mm * px_per_mm)
         self._weak_travel_m = self._footprint_m * WEAK_KEYFRAME_TRAVEL
@@ -470,10 +470,9 @@ class Stitcher:
                                   rot_priors=priors)
             mounts = np.zeros((len(win), 2))
         moved = max(float(np.abs(P[:2, 2] - w.H[:2, 2]).max()) for P, w in zip(poses, win))
+        self._gyro_history(win[0])      # before the window's poses change, either way
         if not np.isfinite(moved) or moved > 10.0 or not np.isfinite(mounts).all():
-            self._gyro_history(win[0])
             return          # a correction this large is not a refinement: keep the registrations
-        self._gyro_history(win[0])
         for w, P, m in zip(win, poses, mounts):
             w.H, w.pitch_rad, w.height_m = P, float(m[0]), float(m[1])
         adjusted = {w.index: w for w in win}

@@ -60,14 +60,12 @@ def merge_instances(instances: Iterable[Instance], shape: tuple[int, int],
         if y1 <= y0 or x1 <= x0:
             continue
         crop = m[y0 - inst.y0: y1 - inst.y0, x0 - inst.x0: x1 - inst.x0]
+        near = 1.0                                   # where the instance votes: its whole box
         if params.support_px > 0:
             k = 2 * params.support_px + 1
             near = cv2.dilate((crop >= 0.5).astype(np.uint8), np.ones((k, k), np.uint8)).astype(np.float32)
-            weighted[y0:y1, x0:x1] += c * crop * near
-            weight[y0:y1, x0:x1] += c * near
-        else:
-            weighted[y0:y1, x0:x1] += c * crop
-            weight[y0:y1, x0:x1] += c
+        weighted[y0:y1, x0:x1] += c * crop * near
+        weight[y0:y1, x0:x1] += c * near
         best[y0:y1, x0:x1] = np.maximum(best[y0:y1, x0:x1], c * (crop >= 0.5))
     share = np.divide(weighted, weight, out=np.zeros_like(weighted), where=weight > 0)
     conf = share * best
