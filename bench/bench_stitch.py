@@ -188,23 +188,26 @@ def measure_peer(bundle: Path, distance_m: float, mode: str) -> dict:
     return res
 
 
-def condition_bundle(work: Path, length_m: float, cond, gyro: bool = False) -> Path:
+def condition_bundle(work: Path, length_m: float, cond, gyro: bool = False, road_seed: int | None = None) -> Path:
     from drivers.sim.offline import render_bundle
     from rover.config import RoverConfig
-    out = work / f"cond_{length_m:g}m{'_gyro' if gyro else ''}" / cond.name
+    seed_tag = "" if road_seed is None else f"_seed{road_seed}"
+    out = work / f"cond_{length_m:g}m{'_gyro' if gyro else ''}{seed_tag}" / cond.name
     if (out / "done").exists():
         return Path((out / "done").read_text())
     import shutil
     shutil.rmtree(out, ignore_errors=True)
     cfg = RoverConfig()
     cfg.sim.road.length_m = length_m + 5
+    if road_seed is not None:         # another road (held-out checks); the default road is seed 7
+        cfg.sim.road.seed = road_seed
     b = Path(render_bundle(cfg, out / "bundle", length_m, conditions=cond, imu=gyro))
     (out / "done").write_text(str(b))
     return b
 
 
 def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: bool = False,
-                       fine_link: bool = False, gyro_fusion: bool = True) -> dict:
+                       fine_link: bool = False, gyro_fusion: bool = True, mount_gate: float | None = None) -> dict:
     """Stitch one conditions bundle as `rover stitch` does and score it against the simulator's truth."""
     import csv
     import cv2
@@ -233,6 +236,8 @@ def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: b
         cfg.mount_solve = cfg.fine_keyframe_link = True
     if fine_link:                     # the finer keyframe link alone
         cfg.fine_keyframe_link = True
+    if mount_gate is not None:        # the mount solve only at this many frames per keyframe or more
+        cfg.mount_solve, cfg.chain_min_frames_per_keyframe = True, mount_gate
     # a bundle with the simulated gyro's pose.csv: the stitcher fuses its rotation (vision.stitch, GYRO_*)
     gyro_kw = {"gyro_sigma_rad": RoverConfig().pose.sim_imu_noise_rad} if pose is not None and gyro_fusion else {}
     with Stitcher(cfg, cam, out, **gyro_kw) as st:
@@ -284,10 +289,11 @@ def run_conditions(args) -> dict:
            f"max jump | err @2 m | ms/frame | max lateral | cpu ms/frame |")
     print(hdr + "\n" + "|---" * 11 + "|", flush=True)
     for c in rows:
-        b = condition_bundle(args.work, args.length, c, args.gyro)
+        b = condition_bundle(args.work, args.length, c, args.gyro, args.road_seed)
         extra = (["--baseline-tree", str(args.baseline_tree)] if args.baseline_tree else []) + \
             (["--new-chain"] if args.new_chain else []) + (["--fine-link"] if args.fine_link else []) + \
-            (["--no-gyro-fusion"] if args.no_gyro_fusion else [])
+            (["--no-gyro-fusion"] if args.no_gyro_fusion else []) + \
+            (["--mount-gate", str(args.mount_gate)] if args.mount_gate is not None else [])
         r = run_child(["--what", "conditions", "--bundle", str(b)] + extra)
         results[c.name] = r
         if "rungs" not in r:
@@ -302,9 +308,14 @@ def run_conditions(args) -> dict:
               f"{r['ms_per_frame_median']:.1f} | {r.get('max_lateral_err_mm', float('nan')):.1f} mm | "
               f"{r.get('cpu_ms_per_frame_median', float('nan')):.1f} |", flush=True)
     tag = ("baseline" if args.baseline_tree else "ours") + ("_gyro" if args.gyro else "") + ("_new" if args.new_chain else "") + \
-        ("_fine" if args.fine_link else "") + ("_nofusion" if args.no_gyro_fusion else "")
+        ("_fine" if args.fine_link else "") + ("_nofusion" if args.no_gyro_fusion else "") + _gate_tag(args) + \
+        ("" if args.road_seed is None else f"_seed{args.road_seed}") + (f"_{args.tag}" if args.tag else "")
     (args.work / f"conditions_{args.length:g}m_{tag}.json").write_text(json.dumps(results, indent=1))
     return results
+
+
+def _gate_tag(args) -> str:
+    return "" if args.mount_gate is None else f"_gate{args.mount_gate:g}"
 
 
 def child(args) -> None:
@@ -316,10 +327,10 @@ def child(args) -> None:
         # its own output folder: a baseline run may go on beside ours on the same bundles
         name = "bench_strip_baseline" if args.baseline_tree else \
             "bench_strip" + ("_new" if args.new_chain else "") + ("_fine" if args.fine_link else "") + \
-            ("_nofusion" if args.no_gyro_fusion else "")
+            ("_nofusion" if args.no_gyro_fusion else "") + _gate_tag(args)
         # a baseline tree's stitcher predates the fusion
         r = measure_conditions(bundle, name, args.new_chain, args.fine_link,
-                               gyro_fusion=not (args.no_gyro_fusion or args.baseline_tree))
+                               gyro_fusion=not (args.no_gyro_fusion or args.baseline_tree), mount_gate=args.mount_gate)
     elif args.what == "ours":
         r = measure_ours(bundle, args.localise)
     else:
@@ -362,6 +373,10 @@ def main() -> None:
     ap.add_argument("--gyro", action="store_true", help="--conditions: bundles with the simulated gyro's pose.csv")
     ap.add_argument("--no-gyro-fusion", action="store_true",
                     help="--conditions --gyro: the gyro feeds the registration's prediction only (as before the fusion)")
+    ap.add_argument("--road-seed", type=int, help="--conditions: render the rows on this road (default: the config's, 7)")
+    ap.add_argument("--tag", default="", help="--conditions: suffix of the results file (parallel runs of a few rows)")
+    ap.add_argument("--mount-gate", type=float, metavar="N",
+                    help="--conditions: stitch.mount_solve on, with chain_min_frames_per_keyframe N (it gates --fine-link too)")
     args = ap.parse_args()
     if args.child:
         child(args)

@@ -144,3 +144,44 @@ def test_keyframe_links_use_the_finer_keypoints(vibrating, tmp_path):
                 assert st._ref.fine is not None and len(st._ref.fine.xy) > len(st._ref.features.xy)
                 finer += int(pl.inliers > st.last_registration[1].inliers)
     assert promoted >= 5 and finer >= 0.8 * promoted
+
+
+def test_link_fit_with_the_mount_held_corrects_only_the_older_frame(model):
+    rng = np.random.default_rng(6)
+    pose = pose_to_matrix(np.array([3e-4, 150.0, 1.5]))
+    ref = (math.radians(0.3), 0.002)
+    src, dst = _pair(model, rng, (0.0, 0.0), ref, pose)
+    f = fit_link(model, src, dst, fit_rigid(src, dst), *ref, free=False)
+    assert f.pitch_rad == 0.0 and f.height_m == 0.0
+    o = model.rect.origin_bev[None, :2]
+    assert np.linalg.norm(apply_h(f.rigid, o) - apply_h(pose, o)) < 0.5
+    # ignoring the older frame's mount would leave millimetres
+    assert np.linalg.norm(apply_h(fit_rigid(src, dst), o) - apply_h(pose, o)) > 2.0
+
+
+def _stitch_poses(bundle, out, **stitch):
+    from rover.bundle import BundleReader
+    from vision.cli import odometry_at
+    from vision.stitch import Stitcher
+    rd = BundleReader(bundle)
+    frames = rd.frames()
+    odo = odometry_at(rd.speed(), np.array([f.t_ns for f in frames]))
+    cfg = RoverConfig().vision.stitch
+    for k, v in stitch.items():
+        setattr(cfg, k, v)
+    pitches = []
+    with Stitcher(cfg, rd.camera(), out) as st:
+        for k, rec in enumerate(frames):
+            pitches.append(st.add(rec.index, rec.t_ns, rd.read_image(rec), float(odo[k])).pitch_rad)
+    return np.loadtxt(out / "strip" / "trajectory.csv", delimiter=",", skiprows=1, ndmin=2), np.array(pitches)
+
+
+def test_mount_solve_is_gated_by_frames_per_keyframe(vibrating, tmp_path):
+    """0.5 m/s at 10 fps leaves 6 frames per 0.3 m keyframe: a gate of 8 solves the mounts only
+    while the rover speeds up from rest (the first second) and holds them after; a gate of 4
+    solves them all the way."""
+    _, held_pitch = _stitch_poses(vibrating, tmp_path / "held", mount_solve=True, chain_min_frames_per_keyframe=8.0)
+    _, solved_pitch = _stitch_poses(vibrating, tmp_path / "solved", mount_solve=True, chain_min_frames_per_keyframe=4.0)
+    assert np.abs(held_pitch[1:8]).max() > 1e-4            # speeding up: many frames per keyframe
+    assert not held_pitch[30:].any()                       # at 0.5 m/s: held
+    assert (np.abs(solved_pitch[30:]) > 1e-4).mean() > 0.5

@@ -239,3 +239,21 @@ def test_a_short_unsure_detection_is_a_speck_listed_apart():
     short.confidence = 0.3
     keep = load_survey_config(None, {"crack_rule": {"specks_apart": False}})
     assert classify_cracks([short], to_run, 1.0, keep)[0].counted
+
+
+def test_a_faint_piece_shorter_than_faint_mm_is_listed_apart():
+    m = np.zeros((200, 600), np.uint8)
+    cv2.line(m, (20, 50), (170, 50), 1, 3)             # 150 mm: no speck, but under faint_mm
+    cv2.line(m, (200, 150), (500, 150), 1, 3)          # 300 mm: over it
+    short, long_ = sorted(_index_of(m > 0), key=lambda c: c.u_min)
+    for c in (short, long_):
+        c.confidence = 0.4
+    cfg = load_survey_config(None, {"crack_rule": {"faint_mm": 250.0, "faint_confidence": 0.45}})
+    recs = classify_cracks([short, long_], to_run, 1.0, cfg)
+    assert not recs[0].counted and recs[0].apart_reason.startswith("faint") and recs[0].confirmed
+    assert recs[1].counted
+    short.confidence = 0.5
+    assert classify_cracks([short], to_run, 1.0, cfg)[0].counted
+    short.confidence = 0.4
+    off = load_survey_config(None, {"crack_rule": {"faint_mm": 0.0}})
+    assert classify_cracks([short], to_run, 1.0, off)[0].counted

@@ -56,7 +56,9 @@ def adjust_window_mounts(poses: list[np.ndarray], mounts: np.ndarray, times_s: n
                          ) -> tuple[list[np.ndarray], np.ndarray]:
     """Refined poses and (n, 2) mounts (pitch rad, height m); links carry their flows.
 
-    ``mount_weights``: prior rows' weights (keypoint px noise / mount sigma) of pitch and height.
+    ``mount_weights``: prior rows' weights (keypoint px noise / mount sigma) of pitch and height,
+    one pair for every frame or an (n, 2) array (a frame whose mount is not solved: a weight that
+    holds it at the calibration).
     """
     return _solve(poses, times_s, links, smoothness, lever_px, iterations, np.array(mounts, dtype=np.float64),
                   mount_weights, pivot_px, rot_priors)
@@ -128,12 +130,13 @@ def _solve(poses, times_s, links, smoothness, lever_px, iterations, mounts, moun
             rows_J.append(J)
             rows_r.append(r)
         if d == 5:                                # zero-mean mount prior on every frame
+            mw = np.broadcast_to(np.asarray(mount_weights, dtype=np.float64), (n, 2))
             J = np.zeros((2 * n, d * n))
             for m in range(n):
-                J[2 * m, d * m + 3] = mount_weights[0]
-                J[2 * m + 1, d * m + 4] = mount_weights[1]
+                J[2 * m, d * m + 3] = mw[m, 0]
+                J[2 * m + 1, d * m + 4] = mw[m, 1]
             rows_J.append(J)
-            rows_r.append((x[:, 3:] * np.asarray(mount_weights)).ravel())
+            rows_r.append((x[:, 3:] * mw).ravel())
         J = np.concatenate(rows_J)
         free = np.ones(d * n, bool)
         free[:3] = False                          # pose 0 fixed (its mount stays free)

@@ -71,12 +71,14 @@ class MountModel:
 
 def fit_link(model: MountModel, src: np.ndarray, dst: np.ndarray, rigid0: np.ndarray,
              ref_pitch_rad: float, ref_height_m: float, prior: MountPrior = MountPrior(),
-             iterations: int = 3) -> LinkFit:
+             iterations: int = 3, free: bool = True) -> LinkFit:
     """Rigid motion plus the new frame's pitch and height from inlier pairs ``src`` -> ``dst``.
 
     ``dst`` lie in the older frame, whose mount estimate (``ref_*``) corrects them first.
     Gauss-Newton from ``rigid0`` on (angle, tx, ty, pitch, height); the priors enter as rows
     scaled by the keypoint noise, so a link that sees little stretch leaves the mount near zero.
+    ``free`` False: the new frame's mount is held at the calibration (only the older frame's
+    estimate corrects the pairs), for a frame whose mount is not solved.
     """
     dst_c = model.corrected(dst, ref_pitch_rad, ref_height_m)
     fp, fh = model.flows(src)
@@ -99,6 +101,8 @@ def fit_link(model: MountModel, src: np.ndarray, dst: np.ndarray, rigid0: np.nda
             J[1:2 * n:2, k] = s * f[:, 0] + c * f[:, 1]
         J[2 * n, 3] = wp
         J[2 * n + 1, 4] = wh
+        if not free:
+            J[:, 3:] = 0.0
         delta = np.linalg.lstsq(J, -r, rcond=None)[0]
         x += delta
         if np.abs(delta).max() < 1e-9:

@@ -59,6 +59,8 @@ WEAK_KEYFRAME_TRAVEL = 0.4
 # the bias is estimated as the slope of gyro - chain heading over the last GYRO_BIAS_WINDOW_S of
 # adjusted frames, and no prior is used before GYRO_MIN_HISTORY_S of them
 GYRO_BIAS_WINDOW_S = 80.0
+MOUNT_STEP_FRAMES = 15          # the motion per frame that gates the mount solve and fine link: median of this many
+MOUNT_HOLD = 100.0              # prior weight, times the vibration prior's, of a mount that is not solved
 GYRO_MIN_HISTORY_S = 10.0
 DebugHook = Callable[[str, int, np.ndarray], None]     # (stage, frame index, image)
 
@@ -102,6 +104,7 @@ class _Win:
     pitch_rad: float = 0.0                       # mount estimate (vision.mount), refined by the adjustment
     height_m: float = 0.0
     gyro_rad: float | None = None                # the gyro's heading (unwrapped, in strip rotation sense)
+    mount_free: bool = False                     # its mount is solved (else held at the calibration)
 
 
 def gyro_bias(hist) -> float | None:
@@ -179,6 +182,8 @@ class Stitcher:
         self._last: _Ref | None = None         # newest frame with features
         self._good: _Ref | None = None         # newest frame placed by image registration
         self._odo_prev: float | None = None    # odometry of the previous frame (measured motion)
+        self._steps: deque[float] = deque(maxlen=MOUNT_STEP_FRAMES)   # recent motion per frame, m
+        self._gate_open = True                 # chain_min_frames_per_keyframe is met (see _frames_per_keyframe_ok)
         self._footprint_m = self.rect.footprint.x_far_m - self.rect.footprint.x_near_m
         self._keyframe_travel_m = self._footprint_m * (1.0 - KEYFRAME_MIN_OVERLAP)
         self._dense_params = DenseParams(scale=dense_scale, max_disagreement_px=WIDE_SEARCH * cfg.max_disagreement_mm * px_per_mm)
@@ -294,7 +299,8 @@ class Stitcher:
                                  rung="skipped")
             H = self.H0.copy()
             self._ref = self._last = self._good = _Ref(index, t_ns, odo_m, heading_rad, H, feats, fine=self._fine(gray))
-            self._window.append(_Win(index, t_ns * 1e-9, H, gyro_rad=self._gyro_now if self._gyro_sigma else None))
+            self._window.append(_Win(index, t_ns * 1e-9, H, gyro_rad=self._gyro_now if self._gyro_sigma else None,
+                                     mount_free=self.cfg.mount_solve))
             return Placement(index, t_ns, H, inliers=len(feats.xy), rung="first")
         # the frames to register to, best first: the keyframe, the newest image-registered frame,
         # and only when neither is in view (a gap longer than the footprint) the newest frame at all
@@ -347,6 +353,8 @@ class Stitcher:
                     moved = float(np.linalg.norm(apply_h(T, np.array([self.centre_px])) - np.array([self.centre_px])))
                     self._odo_k = float(np.clip(0.9 * self._odo_k + 0.1 * moved / d_odo, 0.9, 1.1))
         step = max(0.0, (odo_m - self._odo_prev) * self._odo_k) if self._odo_prev is not None else 0.0
+        self._gate_open = self._frames_per_keyframe_ok(step)
+        solve = self.cfg.mount_solve and self._gate_open
         kf = self._ref
         travelled = abs(odo_m - kf.odo_m) * self._odo_k
         if placed is not None:
@@ -370,8 +378,10 @@ class Stitcher:
                 if fr.ok:
                     T, inliers, src, dst = fr.rigid, fr.inliers, fr.src, fr.dst
                     fine_link = True
-            if rung != "dense" and self.cfg.mount_solve:       # keypoint pairs: the rigid motion with this frame's mount pitch and height
-                lf = fit_link(self.mount, src, dst, T, r.pitch_rad, r.height_m, self.mount_prior)
+            # keypoint pairs: the rigid motion with this frame's mount pitch and height (or with
+            # the mount held, against an older frame whose mount was solved)
+            if rung != "dense" and (solve or r.pitch_rad or r.height_m):
+                lf = fit_link(self.mount, src, dst, T, r.pitch_rad, r.height_m, self.mount_prior, free=solve)
                 T, pitch, height = lf.rigid, lf.pitch_rad, lf.height_m
         else:
             # rung 5: odometry plus heading, from the newest placed frame
@@ -382,7 +392,7 @@ class Stitcher:
         H /= H[2, 2]
         paint = H @ self.mount.correction(pitch, height) if (pitch or height) else H
         win = _Win(index, t_ns * 1e-9, H, pitch_rad=pitch, height_m=height,
-                   gyro_rad=self._gyro_now if self._gyro_sigma else None)
+                   gyro_rad=self._gyro_now if self._gyro_sigma else None, mount_free=solve)
         if src is not None:
             # the keyframe-to-keyframe link carries the chain's heading: all its pairs, at their
             # precision, so the adjustment refines the leaves without blurring the chain
@@ -409,6 +419,18 @@ class Stitcher:
         return Placement(index, t_ns, paint, inliers=inliers, fallback=fallback, reason=reason, rung=rung,
                          pose=H, pitch_rad=pitch, height_m=height)
 
+    def _frames_per_keyframe_ok(self, step_m: float) -> bool:
+        """Whether the measured motion leaves at least chain_min_frames_per_keyframe frames per
+        keyframe, so that the mount solve and the fine keyframe link apply (with fewer, each
+        frame's pitch is held by too few links: bench/RESULTS.md, Stitching)."""
+        self._steps.append(step_m)
+        need = self.cfg.chain_min_frames_per_keyframe
+        if need <= 0:
+            return True
+        per_frame = float(np.median(self._steps))
+        spacing = min(self.cfg.keyframe_m, self._keyframe_travel_m)
+        return per_frame <= 0.0 or spacing / per_frame >= need
+
     def _dense_link(self, feats: Features, kf: _Ref, predicted: np.ndarray):
         """The dense matcher's motion new -> keyframe near ``predicted`` (the keypoint link), or None."""
         dn, do = self.registrar.dense_view(feats), self.registrar.dense_view(kf.features)
@@ -419,7 +441,7 @@ class Stitcher:
 
     def _fine(self, gray: np.ndarray | None) -> Features | None:
         """Finer keypoints of a keyframe (StitchConfig.fine_keyframe_link), else None."""
-        return self.fine.detect(gray) if gray is not None and self.cfg.fine_keyframe_link else None
+        return self.fine.detect(gray) if gray is not None and self.cfg.fine_keyframe_link and self._gate_open else None
 
     def _paint(self, pl: Placement, bev: np.ndarray) -> None:
         c0, c1 = self.paint_cols
@@ -460,10 +482,12 @@ class Stitcher:
         mp = self.mount_prior
         times = np.array([w.t_s for w in win])
         priors = self._gyro_priors(win, links)
-        if self.cfg.mount_solve:
+        if any(w.mount_free for w in win):
+            # frames whose mount is not solved are held at the calibration by a stiff prior
+            free = np.array([[1.0, 1.0] if w.mount_free else [MOUNT_HOLD, MOUNT_HOLD] for w in win])
             poses, mounts = adjust_window_mounts(
                 [w.H for w in win], np.array([[w.pitch_rad, w.height_m] for w in win]), times, links,
-                self.cfg.ba_smoothness, (mp.point_sigma_px / mp.pitch_sigma_rad, mp.point_sigma_px / mp.height_sigma_m),
+                self.cfg.ba_smoothness, free * [mp.point_sigma_px / mp.pitch_sigma_rad, mp.point_sigma_px / mp.height_sigma_m],
                 pivot_px=self.centre_px, rot_priors=priors)
         else:
             poses = adjust_window([w.H for w in win], times, links, self.cfg.ba_smoothness, pivot_px=self.centre_px,

@@ -139,6 +139,8 @@ def classify_cracks(cracks: list, to_run: Callable[[np.ndarray], np.ndarray], mm
         if rule.specks_apart and not confirmed:
             # the rover's speck rule (vision.crack_measure): short and unsure is mostly road texture
             reasons.append(f"speck: shorter than {speck_mm:g} mm and confidence below {speck_confidence:g}")
+        elif pixel_mm < rule.faint_mm and c.confidence < rule.faint_confidence:
+            reasons.append(f"faint: shorter than {rule.faint_mm:g} mm and confidence below {rule.faint_confidence:g}")
         ends = to_run(np.array([[c.u_min, 0.0], [c.u_max + 1, 0.0]], np.float64))
         out.append(CrackRecord(
             c.id, not reasons, "; ".join(reasons), round(length_m, 4), round(w_mean, 3), round(w_max, 3),
