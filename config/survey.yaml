@@ -5,7 +5,7 @@ crack_rule:
   min_length_mm: 25.0      # shorter pieces are listed apart, not counted
   min_width_mm: 1.0        # narrower (mean) ones too
   specks_apart: true       # unsure short detections (under 80 mm and 0.6 confidence: mostly texture) are listed apart
-  faint_mm: 0.0            # pieces shorter than this and below faint_confidence are listed apart (0 = off)
+  faint_mm: 250.0          # pieces shorter than this and below faint_confidence are listed apart (0 = off)
   faint_confidence: 0.45
 orientation_tolerance_deg: 20.0   # longitudinal / transverse within this of travel / across (AASHTO R 85)
 severity_mm: [10.0, 75.0]         # ASTM D6433 L&T: L below 10 mm, M 10-75, H above

@@ -237,7 +237,7 @@ def test_a_short_unsure_detection_is_a_speck_listed_apart():
     short.confidence = 0.7                             # sure of it: a crack under the rule
     assert classify_cracks([short], to_run, 1.0, load_survey_config())[0].counted
     short.confidence = 0.3
-    keep = load_survey_config(None, {"crack_rule": {"specks_apart": False}})
+    keep = load_survey_config(None, {"crack_rule": {"specks_apart": False, "faint_mm": 0.0}})
     assert classify_cracks([short], to_run, 1.0, keep)[0].counted
 
 

@@ -20,8 +20,9 @@ class CrackRule:
     min_width_mm: float = opt(1.0, min=0.0, max=100.0, help="a crack is at least this wide (mean); narrower ones are listed apart, not counted")
     specks_apart: bool = opt(True, help="a detection the rover is unsure of (shorter than speck_mm and less confident than "
                                         "speck_confidence: mostly road texture) is listed apart, not counted")
-    faint_mm: float = opt(0.0, min=0.0, max=10000.0, help="a piece shorter than this (its own pixels) and less confident "
-                          "than faint_confidence is listed apart, not counted (on simulated roads mostly repair scars); 0 = off")
+    faint_mm: float = opt(250.0, min=0.0, max=10000.0, help="a piece shorter than this (its own pixels) and less confident "
+                          "than faint_confidence is listed apart, not counted (on simulated roads mostly repair scars "
+                          "and texture: bench/RESULTS.md, Survey, session 9); 0 = off")
     faint_confidence: float = opt(0.45, min=0.0, max=1.0, help="see faint_mm")
 
 
