@@ -185,3 +185,29 @@ def test_mount_solve_is_gated_by_frames_per_keyframe(vibrating, tmp_path):
     assert np.abs(held_pitch[1:8]).max() > 1e-4            # speeding up: many frames per keyframe
     assert not held_pitch[30:].any()                       # at 0.5 m/s: held
     assert (np.abs(solved_pitch[30:]) > 1e-4).mean() > 0.5
+
+
+def test_a_new_keyframe_is_also_linked_to_the_frames_between(vibrating, tmp_path):
+    """stitch.cross_links: a keyframe's window entry carries its link to the old keyframe and
+    links to frames between the two (registered, so inlier pairs of overlapping views)."""
+    from rover.bundle import BundleReader
+    from vision.cli import odometry_at
+    from vision.stitch import Stitcher
+    rd = BundleReader(vibrating)
+    frames = rd.frames()
+    odo = odometry_at(rd.speed(), np.array([f.t_ns for f in frames]))
+    cfg = RoverConfig().vision.stitch
+    cfg.cross_links = 2
+    crossed = keyframes = 0
+    with Stitcher(cfg, rd.camera(), tmp_path) as st:
+        for k, rec in enumerate(frames):
+            before = st._ref.index if st._ref is not None else None
+            st.add(rec.index, rec.t_ns, rd.read_image(rec), float(odo[k]))
+            if k and st._ref.index == rec.index != before:
+                keyframes += 1
+                links = st._window[-1].links
+                older = {j for j, *_ in links}
+                assert before in older                       # the keyframe-to-keyframe link stays
+                crossed += int(len(older) == 3 and all(before < j < rec.index for j in older - {before}))
+                assert all(len(src) >= cfg.min_inliers // 2 for _, src, *_ in links)
+    assert keyframes >= 5 and crossed >= 0.8 * keyframes

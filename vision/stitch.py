@@ -184,6 +184,7 @@ class Stitcher:
         self._odo_prev: float | None = None    # odometry of the previous frame (measured motion)
         self._steps: deque[float] = deque(maxlen=MOUNT_STEP_FRAMES)   # recent motion per frame, m
         self._gate_open = True                 # chain_min_frames_per_keyframe is met (see _frames_per_keyframe_ok)
+        self._between: list[_Ref] = []         # frames registered to the current keyframe since it became one
         self._footprint_m = self.rect.footprint.x_far_m - self.rect.footprint.x_near_m
         self._keyframe_travel_m = self._footprint_m * (1.0 - KEYFRAME_MIN_OVERLAP)
         self._dense_params = DenseParams(scale=dense_scale, max_disagreement_px=WIDE_SEARCH * cfg.max_disagreement_mm * px_per_mm)
@@ -408,7 +409,12 @@ class Stitcher:
         if placed is not None:
             if promote:
                 new.fine = fine if fine is not None else self._fine(gray)
+                if self.cfg.cross_links:
+                    self._cross_link(new, win, kf)
                 self._ref = new
+                self._between = []
+            elif rung == "keyframe" and r is kf:
+                self._between.append(new)
             self._good = new
         else:
             good = self._good if self._good is not None else kf
@@ -418,6 +424,27 @@ class Stitcher:
         self._last = new
         return Placement(index, t_ns, paint, inliers=inliers, fallback=fallback, reason=reason, rung=rung,
                          pose=H, pitch_rad=pitch, height_m=height)
+
+    def _cross_link(self, new: _Ref, win: _Win, old_kf: _Ref) -> None:
+        """Link a new keyframe also to the frames between it and the old keyframe.
+
+        The keyframe-to-keyframe link shares only a quarter of the footprint, so its rotation is the
+        chain's weakest; a frame half way shares ~60 % with each keyframe, and its two links are a
+        second, independent measure of the rotation between them (the adjustment weighs all three).
+        The frames that overlap both keyframes most are used, ``cross_links`` of them."""
+        # only frames the adjustment window still holds: a link out of it would cut the window short
+        inside = {w.index for w in list(self._window)[1:]}
+        scored = sorted((f for f in self._between if f.index in inside),
+                        key=lambda f: -min(self._overlap(old_kf, f.odo_m), self._overlap(f, new.odo_m)))
+        for f in scored[:self.cfg.cross_links]:
+            if self._overlap(f, new.odo_m) < MIN_REGISTER_OVERLAP or f.features is None:
+                continue
+            reg = self.registrar.register(new.features, f.features, np.linalg.inv(f.H) @ new.H, self.centre_px)
+            if not reg.ok:
+                continue
+            sel = np.linspace(0, len(reg.src) - 1, min(len(reg.src), 60)).astype(int)
+            a, b = reg.src[sel], reg.dst[sel]
+            win.links.append((f.index, a, b, np.stack(self.mount.flows(a), -1), np.stack(self.mount.flows(b), -1), 1.0))
 
     def _frames_per_keyframe_ok(self, step_m: float) -> bool:
         """Whether the measured motion leaves at least chain_min_frames_per_keyframe frames per
