@@ -208,7 +208,7 @@ def condition_bundle(work: Path, length_m: float, cond, gyro: bool = False, road
 
 def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: bool = False,
                        fine_link: bool = False, gyro_fusion: bool = True, mount_gate: float | None = None,
-                       cross_links: int = 0) -> dict:
+                       cross_links: int = 0, chain_gate: float | None = None) -> dict:
     """Stitch one conditions bundle as `rover stitch` does and score it against the simulator's truth."""
     import csv
     import cv2
@@ -241,6 +241,8 @@ def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: b
         cfg.mount_solve, cfg.chain_min_frames_per_keyframe = True, mount_gate
     if cross_links:
         cfg.cross_links = cross_links
+    if chain_gate is not None:        # the gate alone (it switches the fine link; the mount solve stays as set)
+        cfg.chain_min_frames_per_keyframe = chain_gate
     # a bundle with the simulated gyro's pose.csv: the stitcher fuses its rotation (vision.stitch, GYRO_*)
     gyro_kw = {"gyro_sigma_rad": RoverConfig().pose.sim_imu_noise_rad} if pose is not None and gyro_fusion else {}
     with Stitcher(cfg, cam, out, **gyro_kw) as st:
@@ -297,7 +299,8 @@ def run_conditions(args) -> dict:
             (["--new-chain"] if args.new_chain else []) + (["--fine-link"] if args.fine_link else []) + \
             (["--no-gyro-fusion"] if args.no_gyro_fusion else []) + \
             (["--mount-gate", str(args.mount_gate)] if args.mount_gate is not None else []) + \
-            (["--cross-links", str(args.cross_links)] if args.cross_links else [])
+            (["--cross-links", str(args.cross_links)] if args.cross_links else []) + \
+            (["--chain-gate", str(args.chain_gate)] if args.chain_gate is not None else [])
         r = run_child(["--what", "conditions", "--bundle", str(b)] + extra)
         results[c.name] = r
         if "rungs" not in r:
@@ -319,7 +322,8 @@ def run_conditions(args) -> dict:
 
 
 def _gate_tag(args) -> str:
-    return ("" if args.mount_gate is None else f"_gate{args.mount_gate:g}") + (f"_cross{args.cross_links}" if args.cross_links else "")
+    return ("" if args.mount_gate is None else f"_gate{args.mount_gate:g}") + (f"_cross{args.cross_links}" if args.cross_links else "") + \
+        ("" if args.chain_gate is None else f"_chaingate{args.chain_gate:g}")
 
 
 def child(args) -> None:
@@ -335,7 +339,7 @@ def child(args) -> None:
         # a baseline tree's stitcher predates the fusion
         r = measure_conditions(bundle, name, args.new_chain, args.fine_link,
                                gyro_fusion=not (args.no_gyro_fusion or args.baseline_tree), mount_gate=args.mount_gate,
-                               cross_links=args.cross_links)
+                               cross_links=args.cross_links, chain_gate=args.chain_gate)
     elif args.what == "ours":
         r = measure_ours(bundle, args.localise)
     else:
@@ -380,6 +384,8 @@ def main() -> None:
                     help="--conditions --gyro: the gyro feeds the registration's prediction only (as before the fusion)")
     ap.add_argument("--road-seed", type=int, help="--conditions: render the rows on this road (default: the config's, 7)")
     ap.add_argument("--tag", default="", help="--conditions: suffix of the results file (parallel runs of a few rows)")
+    ap.add_argument("--chain-gate", type=float, metavar="N",
+                    help="--conditions: stitch.chain_min_frames_per_keyframe N alone (with --fine-link: the fine link gated)")
     ap.add_argument("--cross-links", type=int, default=0, metavar="N", help="--conditions: stitch.cross_links N")
     ap.add_argument("--mount-gate", type=float, metavar="N",
                     help="--conditions: stitch.mount_solve on, with chain_min_frames_per_keyframe N (it gates --fine-link too)")

@@ -211,3 +211,23 @@ def test_a_new_keyframe_is_also_linked_to_the_frames_between(vibrating, tmp_path
                 crossed += int(len(older) == 3 and all(before < j < rec.index for j in older - {before}))
                 assert all(len(src) >= cfg.min_inliers // 2 for _, src, *_ in links)
     assert keyframes >= 5 and crossed >= 0.8 * keyframes
+
+
+def test_the_gate_switches_the_fine_link_off_at_few_frames_per_keyframe(vibrating, tmp_path):
+    from rover.bundle import BundleReader
+    from vision.cli import odometry_at
+    from vision.stitch import Stitcher
+    rd = BundleReader(vibrating)
+    frames = rd.frames()
+    odo = odometry_at(rd.speed(), np.array([f.t_ns for f in frames]))
+    for gate, expect_fine in ((8.0, False), (4.0, True)):
+        cfg = RoverConfig().vision.stitch
+        cfg.fine_keyframe_link, cfg.chain_min_frames_per_keyframe = True, gate
+        fine = []
+        with Stitcher(cfg, rd.camera(), tmp_path / f"g{gate:g}") as st:
+            for k, rec in enumerate(frames):
+                before = st._ref.index if st._ref is not None else None
+                st.add(rec.index, rec.t_ns, rd.read_image(rec), float(odo[k]))
+                if k >= 30 and st._ref.index == rec.index != before:      # a keyframe at 0.5 m/s
+                    fine.append(st._ref.fine is not None)
+        assert fine and all(f == expect_fine for f in fine), (gate, fine)
