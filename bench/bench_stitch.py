@@ -351,8 +351,12 @@ def child(args) -> None:
 
 
 def run_child(argv: list[str]) -> dict:
+    # one core: OpenCV is held to one thread in the child, and numpy's BLAS must be too, before
+    # numpy loads: an idle second BLAS thread spins after each large product (the fine link's
+    # matching), and its spinning was counted as per-frame CPU time (57 ms where the frame took 30)
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "bench.bench_stitch", "--child", *argv],
-                            stdout=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[1])
+                            stdout=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[1], env=env)
     t0 = time.perf_counter()
     _, status, ru = os.wait4(proc.pid, 0)
     out = proc.stdout.read()
