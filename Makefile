@@ -20,8 +20,9 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
+# the benchmarks are separate commands, each with its figures and command in bench/RESULTS.md
 bench: $(STAMP)
-	$(BIN)/python -m bench.run_all
+	@grep -h '^    \.venv/bin/python -m bench\.' bench/RESULTS.md | sed 's/^ *//' | sort -u
 
 # On the Raspberry Pi (Bookworm): apt packages, /opt/rover venv, units, `rover doctor`
 pi-install:

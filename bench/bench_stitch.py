@@ -2,7 +2,7 @@
 localisation, peak RSS against run length, and OpenCV's cv2.Stitcher (SCANS) on the same frames.
 
     .venv/bin/python -m bench.bench_stitch --distances 10 30 --peer-m 4
-    .venv/bin/python -m bench.bench_stitch --conditions --length 30 [--rows fps4 shadows ...] [--gyro] [--new-chain | --fine-link]
+    .venv/bin/python -m bench.bench_stitch --conditions --length 30 [--rows fps4 shadows ...] [--gyro] [--road-seed S] [--plain-chain | --new-chain | --chain-gate N | --cross-links N]
 
 ``--conditions`` renders each row of ``drivers.sim.conditions.table`` (frame rates, speeds with
 stops, shadows, exposure steps, low texture, wet patches, a lane change, vibration x2) and prints
@@ -208,7 +208,7 @@ def condition_bundle(work: Path, length_m: float, cond, gyro: bool = False, road
 
 def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: bool = False,
                        fine_link: bool = False, gyro_fusion: bool = True, mount_gate: float | None = None,
-                       cross_links: int = 0, chain_gate: float | None = None) -> dict:
+                       cross_links: int = 0, chain_gate: float | None = None, plain: bool = False) -> dict:
     """Stitch one conditions bundle as `rover stitch` does and score it against the simulator's truth."""
     import csv
     import cv2
@@ -235,6 +235,8 @@ def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: b
     cfg = RoverConfig().vision.stitch
     if new_chain:                     # the opt-in chain of issue 12 (baseline trees lack the keys)
         cfg.mount_solve = cfg.fine_keyframe_link = True
+    if plain:                         # the chain before session 9: no fine link, no gate
+        cfg.fine_keyframe_link, cfg.chain_min_frames_per_keyframe = False, 0.0
     if fine_link:                     # the finer keyframe link alone
         cfg.fine_keyframe_link = True
     if mount_gate is not None:        # the mount solve only at this many frames per keyframe or more
@@ -300,7 +302,8 @@ def run_conditions(args) -> dict:
             (["--no-gyro-fusion"] if args.no_gyro_fusion else []) + \
             (["--mount-gate", str(args.mount_gate)] if args.mount_gate is not None else []) + \
             (["--cross-links", str(args.cross_links)] if args.cross_links else []) + \
-            (["--chain-gate", str(args.chain_gate)] if args.chain_gate is not None else [])
+            (["--chain-gate", str(args.chain_gate)] if args.chain_gate is not None else []) + \
+            (["--plain-chain"] if args.plain_chain else [])
         r = run_child(["--what", "conditions", "--bundle", str(b)] + extra)
         results[c.name] = r
         if "rungs" not in r:
@@ -323,7 +326,7 @@ def run_conditions(args) -> dict:
 
 def _gate_tag(args) -> str:
     return ("" if args.mount_gate is None else f"_gate{args.mount_gate:g}") + (f"_cross{args.cross_links}" if args.cross_links else "") + \
-        ("" if args.chain_gate is None else f"_chaingate{args.chain_gate:g}")
+        ("" if args.chain_gate is None else f"_chaingate{args.chain_gate:g}") + ("_plain" if args.plain_chain else "")
 
 
 def child(args) -> None:
@@ -339,7 +342,8 @@ def child(args) -> None:
         # a baseline tree's stitcher predates the fusion
         r = measure_conditions(bundle, name, args.new_chain, args.fine_link,
                                gyro_fusion=not (args.no_gyro_fusion or args.baseline_tree), mount_gate=args.mount_gate,
-                               cross_links=args.cross_links, chain_gate=args.chain_gate)
+                               cross_links=args.cross_links, chain_gate=args.chain_gate,
+                               plain=args.plain_chain)
     elif args.what == "ours":
         r = measure_ours(bundle, args.localise)
     else:
@@ -388,6 +392,8 @@ def main() -> None:
                     help="--conditions --gyro: the gyro feeds the registration's prediction only (as before the fusion)")
     ap.add_argument("--road-seed", type=int, help="--conditions: render the rows on this road (default: the config's, 7)")
     ap.add_argument("--tag", default="", help="--conditions: suffix of the results file (parallel runs of a few rows)")
+    ap.add_argument("--plain-chain", action="store_true",
+                    help="--conditions: the chain before session 9 (stitch.fine_keyframe_link off, no gate)")
     ap.add_argument("--chain-gate", type=float, metavar="N",
                     help="--conditions: stitch.chain_min_frames_per_keyframe N alone (with --fine-link: the fine link gated)")
     ap.add_argument("--cross-links", type=int, default=0, metavar="N", help="--conditions: stitch.cross_links N")

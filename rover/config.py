@@ -162,8 +162,8 @@ class StitchConfig:
     flush_every: int = opt(50, min=1, max=100000, help="write tiles, strip.json and trajectory.csv every N frames")
     mount_solve: bool = opt(False, help="solve each frame's mount pitch and height (vision/mount.py): no camera-position jumps from vibration, but a larger chain scale error on some simulated rows (bench/RESULTS.md)")
     cross_links: int = opt(0, min=0, max=10, help="a new keyframe is also registered to this many of the frames between it and the old keyframe (a second measure of the rotation between keyframes, the chain's weakest link); 0 = off")
-    chain_min_frames_per_keyframe: float = opt(0.0, min=0.0, max=100.0, help="mount_solve and fine_keyframe_link apply only while the measured motion leaves at least this many frames per keyframe (with fewer, each frame's pitch is held by too few links); 0 = always")
-    fine_keyframe_link: bool = opt(False, help="register each new keyframe to the old one again on finer keypoints (less heading noise per link; one more SIFT pass per keyframe)")
+    chain_min_frames_per_keyframe: float = opt(3.0, min=0.0, max=100.0, help="mount_solve and fine_keyframe_link apply only while the measured motion leaves at least this many frames per keyframe (below 3 the fine link cost more than it gained; the mount solve needs about 5: bench/RESULTS.md, Stitching, session 9); 0 = always")
+    fine_keyframe_link: bool = opt(True, help="register each new keyframe to the old one again on finer keypoints: half the rotation noise per link (0.13 against 0.28 mrad), the chain's lateral drift with it (bench/RESULTS.md, Stitching, session 9); one more SIFT pass per keyframe")
 
 
 @dataclass
