@@ -24,6 +24,7 @@ def test_service_contract():
     assert s["Type"] == "notify" and s["NotifyAccess"] == "main"
     assert int(s["WatchdogSec"]) > 0 and s["Restart"] == "on-failure"
     assert "rover run --config" in s["ExecStart"]
+    assert "OPENBLAS_NUM_THREADS=1" in s["Environment"].split()        # no spinning BLAS thread on the Pi
     assert s["User"] == "rover" and set(s["SupplementaryGroups"].split()) == {"dialout", "video", "gpio"}
     for key, value in {"ProtectSystem": "strict", "ProtectHome": "yes", "PrivateTmp": "yes",
                        "NoNewPrivileges": "yes", "DevicePolicy": "closed"}.items():
