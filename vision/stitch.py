@@ -184,7 +184,9 @@ class Stitcher:
         self._odo_prev: float | None = None    # odometry of the previous frame (measured motion)
         self._steps: deque[float] = deque(maxlen=MOUNT_STEP_FRAMES)   # recent motion per frame, m
         self._gate_open = True                 # chain_min_frames_per_keyframe is met (see _frames_per_keyframe_ok)
-        self._between: list[_Ref] = []         # frames registered to the current keyframe since it became one
+        # frames registered to the current keyframe since it became one (stitch.cross_links); only the
+        # adjustment window's can be linked, so no more are kept (each holds its keypoints)
+        self._between: deque[_Ref] = deque(maxlen=cfg.ba_window)
         self._footprint_m = self.rect.footprint.x_far_m - self.rect.footprint.x_near_m
         self._keyframe_travel_m = self._footprint_m * (1.0 - KEYFRAME_MIN_OVERLAP)
         self._dense_params = DenseParams(scale=dense_scale, max_disagreement_px=WIDE_SEARCH * cfg.max_disagreement_mm * px_per_mm)
@@ -412,8 +414,8 @@ class Stitcher:
                 if self.cfg.cross_links:
                     self._cross_link(new, win, kf)
                 self._ref = new
-                self._between = []
-            elif rung == "keyframe" and r is kf:
+                self._between.clear()
+            elif rung == "keyframe" and r is kf and self.cfg.cross_links:
                 self._between.append(new)
             self._good = new
         else:
