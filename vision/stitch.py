@@ -59,9 +59,9 @@ WEAK_KEYFRAME_TRAVEL = 0.4
 # the bias is estimated as the slope of gyro - chain heading over the last GYRO_BIAS_WINDOW_S of
 # adjusted frames, and no prior is used before GYRO_MIN_HISTORY_S of them
 GYRO_BIAS_WINDOW_S = 80.0
+GYRO_MIN_HISTORY_S = 10.0
 MOUNT_STEP_FRAMES = 15          # the motion per frame that gates the mount solve and fine link: median of this many
 MOUNT_HOLD = 100.0              # prior weight, times the vibration prior's, of a mount that is not solved
-GYRO_MIN_HISTORY_S = 10.0
 DebugHook = Callable[[str, int, np.ndarray], None]     # (stage, frame index, image)
 
 
