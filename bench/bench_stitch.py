@@ -317,15 +317,17 @@ def run_conditions(args) -> dict:
               f"{r['max_pos_err_mm']:.1f} mm | {r['max_jump_mm']:.1f} mm | {r['err_at_2m_mm']:.1f} mm | "
               f"{r['ms_per_frame_median']:.1f} | {r.get('max_lateral_err_mm', float('nan')):.1f} mm | "
               f"{r.get('cpu_ms_per_frame_median', float('nan')):.1f} |", flush=True)
-    tag = ("baseline" if args.baseline_tree else "ours") + ("_gyro" if args.gyro else "") + ("_new" if args.new_chain else "") + \
-        ("_fine" if args.fine_link else "") + ("_nofusion" if args.no_gyro_fusion else "") + _gate_tag(args) + \
+    tag = ("baseline" if args.baseline_tree else "ours") + ("_gyro" if args.gyro else "") + _variant_tag(args) + \
         ("" if args.road_seed is None else f"_seed{args.road_seed}") + (f"_{args.tag}" if args.tag else "")
     (args.work / f"conditions_{args.length:g}m_{tag}.json").write_text(json.dumps(results, indent=1))
     return results
 
 
-def _gate_tag(args) -> str:
-    return ("" if args.mount_gate is None else f"_gate{args.mount_gate:g}") + (f"_cross{args.cross_links}" if args.cross_links else "") + \
+def _variant_tag(args) -> str:
+    """The chain variant's suffix, of the strip folder and the results file alike."""
+    return ("_new" if args.new_chain else "") + ("_fine" if args.fine_link else "") + \
+        ("_nofusion" if args.no_gyro_fusion else "") + \
+        ("" if args.mount_gate is None else f"_gate{args.mount_gate:g}") + (f"_cross{args.cross_links}" if args.cross_links else "") + \
         ("" if args.chain_gate is None else f"_chaingate{args.chain_gate:g}") + ("_plain" if args.plain_chain else "")
 
 
@@ -336,9 +338,7 @@ def child(args) -> None:
         sys.path.insert(0, str(Path(args.baseline_tree).resolve()))
     if args.what == "conditions":
         # its own output folder: a baseline run may go on beside ours on the same bundles
-        name = "bench_strip_baseline" if args.baseline_tree else \
-            "bench_strip" + ("_new" if args.new_chain else "") + ("_fine" if args.fine_link else "") + \
-            ("_nofusion" if args.no_gyro_fusion else "") + _gate_tag(args)
+        name = "bench_strip_baseline" if args.baseline_tree else "bench_strip" + _variant_tag(args)
         # a baseline tree's stitcher predates the fusion
         r = measure_conditions(bundle, name, args.new_chain, args.fine_link,
                                gyro_fusion=not (args.no_gyro_fusion or args.baseline_tree), mount_gate=args.mount_gate,

@@ -46,7 +46,8 @@ WIDE_SEARCH = 3.0               # rung 3: search radius and allowed disagreement
 FINE_SCALE = 0.7
 FINE_FEATURES = 2000
 FINE_RADIUS_PX = 10.0
-FINE_LINK_POINTS = 400          # the fine link's pairs kept for the bundle adjustment (others keep 60)
+LINK_POINTS = 60                # inlier pairs a link keeps for the bundle adjustment
+FINE_LINK_POINTS = 400          # the fine link's (it carries the chain's heading)
 FINE_LINK_WEIGHT = 1.0 / 0.57   # its keypoints are located ~register_scale / FINE_SCALE as noisily
 # weak texture (a keyframe link with < 3 * min_inliers keypoint inliers): the few low-contrast
 # keypoints are located to ~1 px and their links carry 1-2 mrad of rotation error each; the dense
@@ -399,10 +400,8 @@ class Stitcher:
         if src is not None:
             # the keyframe-to-keyframe link carries the chain's heading: all its pairs, at their
             # precision, so the adjustment refines the leaves without blurring the chain
-            sel = np.linspace(0, len(src) - 1, min(len(src), FINE_LINK_POINTS if fine_link else 60)).astype(int)
-            a, b = src[sel], dst[sel]
-            win.links.append((r.index, a, b, np.stack(self.mount.flows(a), -1), np.stack(self.mount.flows(b), -1),
-                              FINE_LINK_WEIGHT if fine_link else 1.0))
+            win.links.append(self._link(r.index, src, dst, FINE_LINK_POINTS if fine_link else LINK_POINTS,
+                                        FINE_LINK_WEIGHT if fine_link else 1.0))
         self._window.append(win)
         if feats is None:
             return Placement(index, t_ns, H, fallback=True, reason=reason, rung=rung)
@@ -444,9 +443,14 @@ class Stitcher:
             reg = self.registrar.register(new.features, f.features, np.linalg.inv(f.H) @ new.H, self.centre_px)
             if not reg.ok:
                 continue
-            sel = np.linspace(0, len(reg.src) - 1, min(len(reg.src), 60)).astype(int)
-            a, b = reg.src[sel], reg.dst[sel]
-            win.links.append((f.index, a, b, np.stack(self.mount.flows(a), -1), np.stack(self.mount.flows(b), -1), 1.0))
+            win.links.append(self._link(f.index, reg.src, reg.dst, LINK_POINTS, 1.0))
+
+    def _link(self, older_index: int, src: np.ndarray, dst: np.ndarray, points: int, weight: float) -> tuple:
+        """A link of the adjustment window: up to ``points`` of the inlier pairs, spread evenly, with
+        their mount flows (_Win.links)."""
+        sel = np.linspace(0, len(src) - 1, min(len(src), points)).astype(int)
+        a, b = src[sel], dst[sel]
+        return older_index, a, b, np.stack(self.mount.flows(a), -1), np.stack(self.mount.flows(b), -1), weight
 
     def _frames_per_keyframe_ok(self, step_m: float) -> bool:
         """Whether the measured motion leaves at least chain_min_frames_per_keyframe frames per
