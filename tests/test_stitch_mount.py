@@ -124,25 +124,33 @@ def test_pitch_vibration_gives_no_single_frame_jump(vibrating):
     assert np.hypot(*err.T).max() < 0.01
 
 
-def test_keyframe_links_use_the_finer_keypoints(vibrating, tmp_path):
+def _drive(bundle, out, **stitch):
+    """Stitch ``bundle`` frame by frame with these StitchConfig values; yields, after each frame,
+    (k, stitcher, placement, keyframe index before the frame, whether the frame became the keyframe)."""
     from rover.bundle import BundleReader
     from vision.cli import odometry_at
     from vision.stitch import Stitcher
-    rd = BundleReader(vibrating)
+    rd = BundleReader(bundle)
     frames = rd.frames()
     odo = odometry_at(rd.speed(), np.array([f.t_ns for f in frames]))
-    finer = promoted = 0
     cfg = RoverConfig().vision.stitch
-    cfg.fine_keyframe_link = True
-    with Stitcher(cfg, rd.camera(), tmp_path) as st:
-        assert st.fine.params.scale > st.registrar.params.scale
+    for key, value in stitch.items():
+        setattr(cfg, key, value)
+    with Stitcher(cfg, rd.camera(), out) as st:
         for k, rec in enumerate(frames):
             before = st._ref.index if st._ref is not None else None
             pl = st.add(rec.index, rec.t_ns, rd.read_image(rec), float(odo[k]))
-            if k and st._ref.index == rec.index != before and pl.rung == "keyframe":
-                promoted += 1
-                assert st._ref.fine is not None and len(st._ref.fine.xy) > len(st._ref.features.xy)
-                finer += int(pl.inliers > st.last_registration[1].inliers)
+            yield k, st, pl, before, bool(k) and st._ref.index == rec.index != before
+
+
+def test_keyframe_links_use_the_finer_keypoints(vibrating, tmp_path):
+    finer = promoted = 0
+    for k, st, pl, before, new_kf in _drive(vibrating, tmp_path, fine_keyframe_link=True):
+        assert st.fine.params.scale > st.registrar.params.scale
+        if new_kf and pl.rung == "keyframe":
+            promoted += 1
+            assert st._ref.fine is not None and len(st._ref.fine.xy) > len(st._ref.features.xy)
+            finer += int(pl.inliers > st.last_registration[1].inliers)
     assert promoted >= 5 and finer >= 0.8 * promoted
 
 
@@ -160,19 +168,7 @@ def test_link_fit_with_the_mount_held_corrects_only_the_older_frame(model):
 
 
 def _stitch_poses(bundle, out, **stitch):
-    from rover.bundle import BundleReader
-    from vision.cli import odometry_at
-    from vision.stitch import Stitcher
-    rd = BundleReader(bundle)
-    frames = rd.frames()
-    odo = odometry_at(rd.speed(), np.array([f.t_ns for f in frames]))
-    cfg = RoverConfig().vision.stitch
-    for k, v in stitch.items():
-        setattr(cfg, k, v)
-    pitches = []
-    with Stitcher(cfg, rd.camera(), out) as st:
-        for k, rec in enumerate(frames):
-            pitches.append(st.add(rec.index, rec.t_ns, rd.read_image(rec), float(odo[k])).pitch_rad)
+    pitches = [pl.pitch_rad for _, _, pl, _, _ in _drive(bundle, out, **stitch)]
     return np.loadtxt(out / "strip" / "trajectory.csv", delimiter=",", skiprows=1, ndmin=2), np.array(pitches)
 
 
@@ -190,46 +186,24 @@ def test_mount_solve_is_gated_by_frames_per_keyframe(vibrating, tmp_path):
 def test_a_new_keyframe_is_also_linked_to_the_frames_between(vibrating, tmp_path):
     """stitch.cross_links: a keyframe's window entry carries its link to the old keyframe and
     links to frames between the two (registered, so inlier pairs of overlapping views)."""
-    from rover.bundle import BundleReader
-    from vision.cli import odometry_at
-    from vision.stitch import Stitcher
-    rd = BundleReader(vibrating)
-    frames = rd.frames()
-    odo = odometry_at(rd.speed(), np.array([f.t_ns for f in frames]))
-    cfg = RoverConfig().vision.stitch
-    cfg.cross_links = 2
     crossed = keyframes = 0
-    with Stitcher(cfg, rd.camera(), tmp_path) as st:
-        for k, rec in enumerate(frames):
-            before = st._ref.index if st._ref is not None else None
-            st.add(rec.index, rec.t_ns, rd.read_image(rec), float(odo[k]))
-            if k and st._ref.index == rec.index != before:
-                keyframes += 1
-                links = st._window[-1].links
-                older = {j for j, *_ in links}
-                assert before in older                       # the keyframe-to-keyframe link stays
-                crossed += int(len(older) == 3 and all(before < j < rec.index for j in older - {before}))
-                assert all(len(src) >= cfg.min_inliers // 2 for _, src, *_ in links)
+    for k, st, pl, before, new_kf in _drive(vibrating, tmp_path, cross_links=2):
+        if new_kf:
+            keyframes += 1
+            links = st._window[-1].links
+            older = {j for j, *_ in links}
+            assert before in older                       # the keyframe-to-keyframe link stays
+            crossed += int(len(older) == 3 and all(before < j < pl.index for j in older - {before}))
+            assert all(len(src) >= st.cfg.min_inliers // 2 for _, src, *_ in links)
     assert keyframes >= 5 and crossed >= 0.8 * keyframes
 
 
 def test_the_gate_switches_the_fine_link_off_at_few_frames_per_keyframe(vibrating, tmp_path):
-    from rover.bundle import BundleReader
-    from vision.cli import odometry_at
-    from vision.stitch import Stitcher
-    rd = BundleReader(vibrating)
-    frames = rd.frames()
-    odo = odometry_at(rd.speed(), np.array([f.t_ns for f in frames]))
     for gate, expect_fine in ((8.0, False), (4.0, True)):
-        cfg = RoverConfig().vision.stitch
-        cfg.fine_keyframe_link, cfg.chain_min_frames_per_keyframe = True, gate
-        fine = []
-        with Stitcher(cfg, rd.camera(), tmp_path / f"g{gate:g}") as st:
-            for k, rec in enumerate(frames):
-                before = st._ref.index if st._ref is not None else None
-                st.add(rec.index, rec.t_ns, rd.read_image(rec), float(odo[k]))
-                if k >= 30 and st._ref.index == rec.index != before:      # a keyframe at 0.5 m/s
-                    fine.append(st._ref.fine is not None)
+        fine = [st._ref.fine is not None
+                for k, st, _, _, new_kf in _drive(vibrating, tmp_path / f"g{gate:g}", fine_keyframe_link=True,
+                                                   chain_min_frames_per_keyframe=gate)
+                if k >= 30 and new_kf]                       # a keyframe at 0.5 m/s
         assert fine and all(f == expect_fine for f in fine), (gate, fine)
 
 
