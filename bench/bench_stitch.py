@@ -2,7 +2,7 @@
 localisation, peak RSS against run length, and OpenCV's cv2.Stitcher (SCANS) on the same frames.
 
     .venv/bin/python -m bench.bench_stitch --distances 10 30 --peer-m 4
-    .venv/bin/python -m bench.bench_stitch --conditions --length 30 [--rows fps4 shadows ...] [--gyro] [--road-seed S] [--plain-chain | --new-chain | --chain-gate N | --cross-links N]
+    .venv/bin/python -m bench.bench_stitch --conditions --length 30 [--rows fps4 shadows ...] [--gyro] [--road-seed S] [--plain-chain | --new-chain | --chain-gate N | --cross-links N] [--set KEY=VALUE]
 
 ``--conditions`` renders each row of ``drivers.sim.conditions.table`` (frame rates, speeds with
 stops, shadows, exposure steps, low texture, wet patches, a lane change, vibration x2) and prints
@@ -206,9 +206,30 @@ def condition_bundle(work: Path, length_m: float, cond, gyro: bool = False, road
     return b
 
 
+def apply_overrides(cfg, overrides) -> None:
+    """``KEY=VALUE`` settings of the stitch config (--set), each value read as YAML and checked against
+    the key's type."""
+    import dataclasses
+    import yaml
+    fields = {f.name: f for f in dataclasses.fields(cfg)}
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep or key not in fields:
+            raise SystemExit(f"--set {item!r}: expected KEY=VALUE with KEY one of the stitch config's {sorted(fields)}")
+        value, old = yaml.safe_load(text), getattr(cfg, key)
+        if isinstance(old, bool):
+            ok = isinstance(value, bool)
+        else:
+            ok = not isinstance(value, bool) and isinstance(value, (int, float) if isinstance(old, float) else type(old))
+        if not ok:
+            raise SystemExit(f"--set {item!r}: {key} takes a {type(old).__name__}")
+        setattr(cfg, key, type(old)(value))
+
+
 def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: bool = False,
                        fine_link: bool = False, gyro_fusion: bool = True, mount_gate: float | None = None,
-                       cross_links: int = 0, chain_gate: float | None = None, plain: bool = False) -> dict:
+                       cross_links: int = 0, chain_gate: float | None = None, plain: bool = False,
+                       overrides: tuple[str, ...] = ()) -> dict:
     """Stitch one conditions bundle as `rover stitch` does and score it against the simulator's truth."""
     import csv
     import cv2
@@ -245,6 +266,7 @@ def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: b
         cfg.cross_links = cross_links
     if chain_gate is not None:        # the gate alone (it switches the fine link; the mount solve stays as set)
         cfg.chain_min_frames_per_keyframe = chain_gate
+    apply_overrides(cfg, overrides)
     # a bundle with the simulated gyro's pose.csv: the stitcher fuses its rotation (vision.stitch, GYRO_*)
     gyro_kw = {"gyro_sigma_rad": RoverConfig().pose.sim_imu_noise_rad} if pose is not None and gyro_fusion else {}
     with Stitcher(cfg, cam, out, **gyro_kw) as st:
@@ -303,7 +325,7 @@ def run_conditions(args) -> dict:
             (["--mount-gate", str(args.mount_gate)] if args.mount_gate is not None else []) + \
             (["--cross-links", str(args.cross_links)] if args.cross_links else []) + \
             (["--chain-gate", str(args.chain_gate)] if args.chain_gate is not None else []) + \
-            (["--plain-chain"] if args.plain_chain else [])
+            (["--plain-chain"] if args.plain_chain else []) + [f"--set={kv}" for kv in args.set]
         r = run_child(["--what", "conditions", "--bundle", str(b)] + extra)
         results[c.name] = r
         if "rungs" not in r:
@@ -328,7 +350,8 @@ def _variant_tag(args) -> str:
     return ("_new" if args.new_chain else "") + ("_fine" if args.fine_link else "") + \
         ("_nofusion" if args.no_gyro_fusion else "") + \
         ("" if args.mount_gate is None else f"_gate{args.mount_gate:g}") + (f"_cross{args.cross_links}" if args.cross_links else "") + \
-        ("" if args.chain_gate is None else f"_chaingate{args.chain_gate:g}") + ("_plain" if args.plain_chain else "")
+        ("" if args.chain_gate is None else f"_chaingate{args.chain_gate:g}") + ("_plain" if args.plain_chain else "") + \
+        "".join("_" + kv.replace("=", "").replace("_", "") for kv in args.set)
 
 
 def child(args) -> None:
@@ -343,7 +366,7 @@ def child(args) -> None:
         r = measure_conditions(bundle, name, args.new_chain, args.fine_link,
                                gyro_fusion=not (args.no_gyro_fusion or args.baseline_tree), mount_gate=args.mount_gate,
                                cross_links=args.cross_links, chain_gate=args.chain_gate,
-                               plain=args.plain_chain)
+                               plain=args.plain_chain, overrides=tuple(args.set))
     elif args.what == "ours":
         r = measure_ours(bundle, args.localise)
     else:
@@ -397,6 +420,8 @@ def main() -> None:
     ap.add_argument("--chain-gate", type=float, metavar="N",
                     help="--conditions: stitch.chain_min_frames_per_keyframe N alone (with --fine-link: the fine link gated)")
     ap.add_argument("--cross-links", type=int, default=0, metavar="N", help="--conditions: stitch.cross_links N")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="--conditions: set a stitch config key for this run (repeatable), e.g. fine_link_refine_px=25")
     ap.add_argument("--mount-gate", type=float, metavar="N",
                     help="--conditions: stitch.mount_solve on, with chain_min_frames_per_keyframe N (it gates --fine-link too)")
     args = ap.parse_args()

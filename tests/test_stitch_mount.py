@@ -222,3 +222,33 @@ def test_frames_between_keyframes_are_not_hoarded(vibrating, tmp_path):
             for k in range(60):                      # standing still: the same view, the same odometry
                 st.add(k, rec.t_ns + k * 100_000_000, img, 1.0)
             assert len(st._between) == most
+
+
+def test_fine_link_pairs_are_refined_and_keep_the_track(vibrating, tmp_path, monkeypatch):
+    """stitch.fine_link_refine_px: every fine keyframe link's pairs go through the patch alignment,
+    the keyframe keeps its BEV for it (and only then), and the camera track holds its lateral place."""
+    import vision.stitch as stitch_mod
+    calls = []
+    real = stitch_mod.refine_pairs
+
+    def spy(*a, **kw):
+        out = real(*a, **kw)
+        calls.append((len(a[2]), len(out[0])))
+        return out
+    monkeypatch.setattr(stitch_mod, "refine_pairs", spy)
+    fine = 0
+    for k, st, pl, before, new_kf in _drive(vibrating, tmp_path / "on", fine_link_refine_px=25):
+        if new_kf and pl.rung == "keyframe":
+            fine += 1
+            assert st._ref.gray is not None and st._ref.gray.shape == (st.rect.height, st.rect.width)
+    assert fine >= 5 and len(calls) >= fine - 1
+    assert all(kept >= 0.5 * n for n, kept in calls)          # textured road: most pairs converge
+    calls.clear()
+    for k, st, pl, before, new_kf in _drive(vibrating, tmp_path / "off", fine_link_refine_px=0):
+        assert st._ref is None or st._ref.gray is None
+    assert not calls
+    traj = np.loadtxt(tmp_path / "on" / "strip" / "trajectory.csv", delimiter=",", skiprows=1, ndmin=2)
+    truth = _truth(vibrating)
+    err = traj[:, 2:4] - np.array([truth[int(t)] for t in traj[:, 1]])
+    # along the track the vibration's jumps stay (the frames' mount is not solved), across it the chain holds
+    assert np.abs(err[:, 1]).max() < 0.003 and np.hypot(*err.T).max() < 0.02

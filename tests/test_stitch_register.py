@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vision.register import Registrar, RegisterParams, apply_h, fit_rigid
+from vision.register import Registrar, RegisterParams, apply_h, fit_rigid, refine_pairs
 
 DATA = Path(__file__).parent / "data" / "stitch"
 
@@ -105,3 +105,31 @@ def test_simulated_frame_pairs_link_without_bias(tmp_path):
     st.close()
     along, across = np.mean(errs, axis=0)
     assert abs(along) < 0.08 and abs(across) < 0.1, (along, across)     # half-pixel levels: +0.22, +0.24
+
+
+def test_refined_pairs_lie_on_the_true_motion():
+    """Pairs matched ~0.5 px off (as keypoints of a reduced view are) come back to a few hundredths."""
+    prev, new, T = _views(dx=30.2, dy=-1.7, rot_deg=0.3)
+    rng = np.random.default_rng(3)
+    src = np.stack([rng.uniform(60, 360, 200), rng.uniform(40, 360, 200)], 1)
+    true = apply_h(T, src)
+    noisy = true + rng.normal(0, 0.5, true.shape)
+    s, d = refine_pairs(new, prev, src, noisy, window_px=25)
+    assert len(s) >= 150                               # textured patches converge both ways
+    before = np.median(np.linalg.norm(noisy - true, axis=1))
+    after = np.median(np.linalg.norm(d - apply_h(T, s), axis=1))
+    assert before > 0.4 and after < 0.1
+
+
+def test_refinement_drops_pairs_that_do_not_align():
+    """A pair matched to the wrong place (beyond the allowed shift) or on a blank patch is not kept."""
+    prev, new, T = _views()
+    src = np.array([[200.0, 200.0], [150.0, 250.0]])
+    dst = apply_h(T, src) + np.array([[6.0, 0.0], [0.0, 0.0]])     # the first 6 px off
+    blank = np.full_like(prev, 128)
+    s, d = refine_pairs(new, prev, src, dst, window_px=25)
+    assert len(s) == 1 and np.allclose(s[0], src[1])
+    s, d = refine_pairs(new, blank, src, dst, window_px=25)
+    assert len(s) == 0
+    s, d = refine_pairs(new, prev, np.zeros((0, 2)), np.zeros((0, 2)))
+    assert s.shape == (0, 2)

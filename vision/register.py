@@ -178,6 +178,33 @@ class Registrar:
         return Registration(True, "", H, rigid, n_in, len(good), src, dst)
 
 
+def refine_pairs(new_gray: np.ndarray, old_gray: np.ndarray, src: np.ndarray, dst: np.ndarray,
+                 window_px: int = 25, max_shift_px: float = 2.0, max_roundtrip_px: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
+    """Matched pairs ``src`` (new frame) -> ``dst`` (old frame) located again to a fraction of a pixel.
+
+    Keypoints found on a reduced view sit ~0.4 full-resolution px from where their patch lies, and
+    a link's rotation is that noise over the pairs' lever arm. Each pair is aligned again by its
+    patch's gradients (Lucas-Kanade, ``window_px`` square, full resolution, no pyramid: the match
+    is the start) from the new frame to the old and back; a pair is kept when the round trip
+    closes within ``max_roundtrip_px`` and it moved at most ``max_shift_px`` from its match.
+    Returns the kept pairs (new, old), full-resolution px.
+    """
+    if len(src) == 0:
+        return src, dst
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.005)
+    win = (int(window_px), int(window_px))
+    p0 = np.ascontiguousarray(src, dtype=np.float32).reshape(-1, 1, 2)
+    p1, ok1, _ = cv2.calcOpticalFlowPyrLK(new_gray, old_gray, p0, np.ascontiguousarray(dst, dtype=np.float32).reshape(-1, 1, 2),
+                                          winSize=win, maxLevel=0, flags=cv2.OPTFLOW_USE_INITIAL_FLOW, criteria=crit)
+    back, ok2, _ = cv2.calcOpticalFlowPyrLK(old_gray, new_gray, p1, p0.copy(), winSize=win, maxLevel=0,
+                                            flags=cv2.OPTFLOW_USE_INITIAL_FLOW, criteria=crit)
+    moved = p1.reshape(-1, 2).astype(np.float64)
+    keep = (ok1.ravel() == 1) & (ok2.ravel() == 1) \
+        & (np.linalg.norm((back - p0).reshape(-1, 2), axis=1) < max_roundtrip_px) \
+        & (np.linalg.norm(moved - dst, axis=1) < max_shift_px)
+    return src[keep], moved[keep]
+
+
 def _lift_contrast(small: np.ndarray, p: RegisterParams) -> np.ndarray:
     """A dull frame (under-exposed, wet, smooth) stretched linearly to the usual local contrast.
 

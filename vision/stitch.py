@@ -28,7 +28,7 @@ from vision.camera_model import CameraModel
 from vision.enhance import EnhanceParams, enhance
 from vision.mount import MountModel, MountPrior, fit_link
 from vision.rectify import Rectifier
-from vision.register import Features, Registrar, RegisterParams, apply_h
+from vision.register import Features, Registrar, RegisterParams, apply_h, fit_rigid, refine_pairs
 from vision.weak_texture import DenseParams, register_dense
 from vision.strip_store import STRIP_DIR, StripStore
 from vision.types import StripStretch
@@ -92,6 +92,7 @@ class _Ref:
     features: Features
     by_image: bool = True        # placed by image registration (not odometry)
     fine: Features | None = None # finer keypoints, keyframes only (FINE_SCALE)
+    gray: np.ndarray | None = None  # its BEV, keyframes only, while the fine link's pairs are refined
     pitch_rad: float = 0.0       # mount estimate (vision.mount)
     height_m: float = 0.0
 
@@ -302,7 +303,8 @@ class Stitcher:
                 return Placement(index, t_ns, None, reason=note + (problem or "no features") + "; waiting for a usable first frame",
                                  rung="skipped")
             H = self.H0.copy()
-            self._ref = self._last = self._good = _Ref(index, t_ns, odo_m, heading_rad, H, feats, fine=self._fine(gray))
+            self._ref = self._last = self._good = _Ref(index, t_ns, odo_m, heading_rad, H, feats, fine=self._fine(gray),
+                                                       gray=self._keep_gray(gray))
             self._window.append(_Win(index, t_ns * 1e-9, H, gyro_rad=self._gyro_now if self._gyro_sigma else None,
                                      mount_free=self.cfg.mount_solve))
             return Placement(index, t_ns, H, inliers=len(feats.xy), rung="first")
@@ -345,7 +347,7 @@ class Stitcher:
         # links, less drift) or earlier when the next frame (at the measured motion) would share
         # too little of the footprint with it; a fallback frame becomes one only when no
         # image-placed frame will overlap the next frame
-        promote = fine_link = False
+        promote = fine_link = refined = False
         fine = None
         pitch = height = 0.0
         if placed is not None:
@@ -382,11 +384,23 @@ class Stitcher:
                 if fr.ok:
                     T, inliers, src, dst = fr.rigid, fr.inliers, fr.src, fr.dst
                     fine_link = True
+                    if self.cfg.fine_link_refine_px and r.gray is not None:
+                        s2, d2 = refine_pairs(gray, r.gray, src, dst, self.cfg.fine_link_refine_px)
+                        if len(s2) >= self.cfg.min_inliers:
+                            src, dst, refined = s2, d2, True
             # keypoint pairs: the rigid motion with this frame's mount pitch and height (or with
             # the mount held, against an older frame whose mount was solved)
             if rung != "dense" and (solve or r.pitch_rad or r.height_m):
                 lf = fit_link(self.mount, src, dst, T, r.pitch_rad, r.height_m, self.mount_prior, free=solve)
                 T, pitch, height = lf.rigid, lf.pitch_rad, lf.height_m
+            elif refined:
+                # refined pairs show the link's own keystone (the two frames' pitch and height): fit it,
+                # and correct this link's pairs only, so the adjustment's rigid fit of them keeps the
+                # rotation without it; the frame itself keeps the calibrated mount (mount_solve is off)
+                lf = fit_link(self.mount, src, dst, T, 0.0, 0.0, self.mount_prior, free=True)
+                fp, fh = self.mount.flows(src)
+                src = src + lf.pitch_rad * fp + lf.height_m * fh
+                T = fit_rigid(src, dst)
         else:
             # rung 5: odometry plus heading, from the newest placed frame
             rung, r, inliers, src = "odometry", self._last, 0, None
@@ -410,6 +424,7 @@ class Stitcher:
         if placed is not None:
             if promote:
                 new.fine = fine if fine is not None else self._fine(gray)
+                new.gray = self._keep_gray(gray)
                 if self.cfg.cross_links:
                     self._cross_link(new, win, kf)
                 self._ref = new
@@ -420,7 +435,7 @@ class Stitcher:
         else:
             good = self._good if self._good is not None else kf
             if (1.0 - (abs(odo_m - good.odo_m) * self._odo_k + step) / self._footprint_m) < MIN_REGISTER_OVERLAP:
-                new.fine = self._fine(gray)
+                new.fine, new.gray = self._fine(gray), self._keep_gray(gray)
                 self._ref = new
         self._last = new
         return Placement(index, t_ns, paint, inliers=inliers, fallback=fallback, reason=reason, rung=rung,
@@ -475,6 +490,10 @@ class Stitcher:
     def _fine(self, gray: np.ndarray | None) -> Features | None:
         """Finer keypoints of a keyframe (StitchConfig.fine_keyframe_link), else None."""
         return self.fine.detect(gray) if gray is not None and self.cfg.fine_keyframe_link and self._gate_open else None
+
+    def _keep_gray(self, gray: np.ndarray | None) -> np.ndarray | None:
+        """A keyframe's BEV, kept only while its fine link's pairs are to be refined."""
+        return gray if self.cfg.fine_link_refine_px and self.cfg.fine_keyframe_link and self._gate_open else None
 
     def _paint(self, pl: Placement, bev: np.ndarray) -> None:
         c0, c1 = self.paint_cols
