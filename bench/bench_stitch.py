@@ -300,7 +300,8 @@ def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: b
             "max_pos_err_mm": 1000.0 * float(pos_err.max()), "max_lateral_err_mm": 1000.0 * float(np.abs(lateral).max()),
             "max_jump_mm": 1000.0 * float(jump.max()),
             "err_at_2m_mm": 1000.0 * float(pos_err[k2]), "along_err_at_2m_mm": 1000.0 * float(err[k2, 0]),
-            "ms_per_frame_median": 1000.0 * float(np.median(times[1:])), "distance_m": float(dist[-1]),
+            "ms_per_frame_median": 1000.0 * float(np.median(times[1:])),
+            "ms_per_frame_p95": 1000.0 * float(np.percentile(times[1:], 95)), "distance_m": float(dist[-1]),
             # CPU time of the process (all its threads) per add: on a loaded machine the wall clock
             # includes the time the process waited for a core
             "cpu_ms_per_frame_median": 1000.0 * float(np.median(cpu[1:])),
@@ -421,7 +422,7 @@ def main() -> None:
                     help="--conditions: stitch.chain_min_frames_per_keyframe N alone (with --fine-link: the fine link gated)")
     ap.add_argument("--cross-links", type=int, default=0, metavar="N", help="--conditions: stitch.cross_links N")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="--conditions: set a stitch config key for this run (repeatable), e.g. fine_link_refine_px=25")
+                    help="--conditions: set a stitch config key for this run (repeatable), e.g. keyframe_link_track_px=25")
     ap.add_argument("--mount-gate", type=float, metavar="N",
                     help="--conditions: stitch.mount_solve on, with chain_min_frames_per_keyframe N (it gates --fine-link too)")
     args = ap.parse_args()

@@ -92,7 +92,7 @@ vision:
     cross_links: 0  # a new keyframe is also registered to this many of the frames between it and the old keyframe (a second measure of the rotation between keyframes, the chain's weakest link); 0 = off (range [0, 10])
     chain_min_frames_per_keyframe: 3.0  # mount_solve and fine_keyframe_link apply only while the measured motion leaves at least this many frames per keyframe (below 3 the fine link cost more than it gained; the mount solve needs about 5: bench/RESULTS.md, Stitching, session 9); 0 = always (range [0.0, 100.0])
     fine_keyframe_link: true  # register each new keyframe to the old one again on finer keypoints: half the rotation noise per link (0.13 against 0.28 mrad), the chain's lateral drift with it (bench/RESULTS.md, Stitching, session 9); one more SIFT pass per keyframe
-    fine_link_refine_px: 0  # the fine keyframe link's pairs located again by patch alignment (Lucas-Kanade, this window in px) and fitted with the link's own mount pitch and height; 0 = off (range [0, 99])
+    keyframe_link_track_px: 0  # the keyframe link tracked: corners of the new keyframe followed into the old one by patch alignment (Lucas-Kanade, this window in px), seeded by the fine link, with the link's own keystone fitted; 0 = off (range [0, 99])
   detect:
     enabled: true  # run the crack detector during the run
     model: package:crack-yolov8n-seg.onnx  # YOLOv8-seg ONNX model: a path, or package:NAME for one shipped with the software (crack-yolov8n-seg.onnx float, crack-yolov8n-seg.int8.onnx for the Pi)

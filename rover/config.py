@@ -164,7 +164,7 @@ class StitchConfig:
     cross_links: int = opt(0, min=0, max=10, help="a new keyframe is also registered to this many of the frames between it and the old keyframe (a second measure of the rotation between keyframes, the chain's weakest link); 0 = off")
     chain_min_frames_per_keyframe: float = opt(3.0, min=0.0, max=100.0, help="mount_solve and fine_keyframe_link apply only while the measured motion leaves at least this many frames per keyframe (below 3 the fine link cost more than it gained; the mount solve needs about 5: bench/RESULTS.md, Stitching, session 9); 0 = always")
     fine_keyframe_link: bool = opt(True, help="register each new keyframe to the old one again on finer keypoints: half the rotation noise per link (0.13 against 0.28 mrad), the chain's lateral drift with it (bench/RESULTS.md, Stitching, session 9); one more SIFT pass per keyframe")
-    fine_link_refine_px: int = opt(0, min=0, max=99, help="the fine keyframe link's pairs located again by patch alignment (Lucas-Kanade, this window in px) and fitted with the link's own mount pitch and height; 0 = off")
+    keyframe_link_track_px: int = opt(0, min=0, max=99, help="the keyframe link tracked: corners of the new keyframe followed into the old one by patch alignment (Lucas-Kanade, this window in px), seeded by the fine link, with the link's own keystone fitted; 0 = off")
 
 
 @dataclass

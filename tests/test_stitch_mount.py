@@ -224,27 +224,31 @@ def test_frames_between_keyframes_are_not_hoarded(vibrating, tmp_path):
             assert len(st._between) == most
 
 
-def test_fine_link_pairs_are_refined_and_keep_the_track(vibrating, tmp_path, monkeypatch):
-    """stitch.fine_link_refine_px: every fine keyframe link's pairs go through the patch alignment,
-    the keyframe keeps its BEV for it (and only then), and the camera track holds its lateral place."""
+def test_keyframe_links_are_tracked_and_keep_the_track(vibrating, tmp_path, monkeypatch):
+    """stitch.keyframe_link_track_px: every fine keyframe link is tracked from the new keyframe's
+    corners, the keyframe keeps its BEV for it (and only then), the adjustment gets the tracked pairs,
+    and the camera track holds its lateral place."""
     import vision.stitch as stitch_mod
     calls = []
-    real = stitch_mod.refine_pairs
+    real = stitch_mod.track
 
     def spy(*a, **kw):
         out = real(*a, **kw)
-        calls.append((len(a[2]), len(out[0])))
+        calls.append(len(out[0]))
         return out
-    monkeypatch.setattr(stitch_mod, "refine_pairs", spy)
-    fine = 0
-    for k, st, pl, before, new_kf in _drive(vibrating, tmp_path / "on", fine_link_refine_px=25):
+    monkeypatch.setattr(stitch_mod, "track", spy)
+    fine = seen = 0
+    for k, st, pl, before, new_kf in _drive(vibrating, tmp_path / "on", keyframe_link_track_px=25):
         if new_kf and pl.rung == "keyframe":
             fine += 1
             assert st._ref.gray is not None and st._ref.gray.shape == (st.rect.height, st.rect.width)
+        if len(calls) > seen:                         # this frame's link was tracked: the adjustment has its pairs
+            assert len(st._window[-1].links[0][1]) == min(calls[-1], stitch_mod.TRACK_LINK_POINTS)
+            seen = len(calls)
     assert fine >= 5 and len(calls) >= fine - 1
-    assert all(kept >= 0.5 * n for n, kept in calls)          # textured road: most pairs converge
+    assert min(calls) >= 300                          # textured road: many more pairs than keypoint inliers
     calls.clear()
-    for k, st, pl, before, new_kf in _drive(vibrating, tmp_path / "off", fine_link_refine_px=0):
+    for k, st, pl, before, new_kf in _drive(vibrating, tmp_path / "off", keyframe_link_track_px=0):
         assert st._ref is None or st._ref.gray is None
     assert not calls
     traj = np.loadtxt(tmp_path / "on" / "strip" / "trajectory.csv", delimiter=",", skiprows=1, ndmin=2)

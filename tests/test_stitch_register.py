@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vision.register import Registrar, RegisterParams, apply_h, fit_rigid, refine_pairs
+from vision.register import Registrar, RegisterParams, apply_h, fit_rigid, refine_pairs, track
 
 DATA = Path(__file__).parent / "data" / "stitch"
 
@@ -133,3 +133,18 @@ def test_refinement_drops_pairs_that_do_not_align():
     assert len(s) == 0
     s, d = refine_pairs(new, prev, np.zeros((0, 2)), np.zeros((0, 2)))
     assert s.shape == (0, 2)
+
+
+def test_tracked_corners_follow_the_motion_across_the_overlap():
+    """Corners of the new view, placed by a motion 0.6 px and 0.5 mrad off, are tracked onto the true one."""
+    prev, new, T = _views(dx=120.4, dy=2.3, rot_deg=0.2)
+    off = np.array([[np.cos(5e-4), -np.sin(5e-4), 0.6], [np.sin(5e-4), np.cos(5e-4), -0.4], [0, 0, 1.0]]) @ T
+    s, d = track(new, prev, off, window_px=25)
+    assert len(s) >= 300
+    assert np.all(apply_h(T, s)[:, 0] < prev.shape[1])            # only where the old view overlaps
+    err = np.linalg.norm(d - apply_h(T, s), axis=1)
+    assert np.median(err) < 0.1
+    rot = fit_rigid(s, d)
+    assert abs(np.arctan2(rot[1, 0], rot[0, 0]) - np.radians(0.2)) < 1e-4
+    s, d = track(np.full_like(new, 90), prev, T)                   # a blank frame has no corners
+    assert len(s) == 0

@@ -22,6 +22,7 @@ import numpy as np
 
 from vision.camera_model import CameraModel
 from vision.rectify import Rectifier
+from vision.register import fit_rigid
 
 _EPS_RAD = 1e-3
 _EPS_M = 1e-3
@@ -120,3 +121,18 @@ def fit_link(model: MountModel, src: np.ndarray, dst: np.ndarray, rigid0: np.nda
 def _apply(M: np.ndarray, xy: np.ndarray) -> np.ndarray:
     p = np.concatenate([xy, np.ones((len(xy), 1))], axis=1) @ M.T
     return p[:, :2] / p[:, 2:3]
+
+
+def keystone_free_link(model: MountModel, src: np.ndarray, dst: np.ndarray, rigid0: np.ndarray,
+                       prior: MountPrior = MountPrior()) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs of a link with its own keystone taken out, and their rigid motion.
+
+    Pairs located to a fraction of a pixel (vision.register.track) show the two frames' different
+    pitch and height; fitted as the new frame's (:func:`fit_link`) and removed from ``src``, a rigid
+    fit of the pairs (the adjustment's) keeps the link's rotation without it. The frame itself keeps
+    its calibrated mount. Returns (corrected src, rigid 3x3 src -> dst).
+    """
+    lf = fit_link(model, src, dst, rigid0, 0.0, 0.0, prior, free=True)
+    fp, fh = model.flows(src)
+    corrected = src + lf.pitch_rad * fp + lf.height_m * fh
+    return corrected, fit_rigid(corrected, dst)

@@ -205,6 +205,26 @@ def refine_pairs(new_gray: np.ndarray, old_gray: np.ndarray, src: np.ndarray, ds
     return src[keep], moved[keep]
 
 
+def track(new_gray: np.ndarray, old_gray: np.ndarray, motion: np.ndarray, window_px: int = 25,
+          max_corners: int = 4000) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs new frame -> old frame found by tracking the new frame's corners into the old one.
+
+    ``motion`` (3x3, new px -> old px, e.g. a keypoint link) places each corner; :func:`refine_pairs`
+    then aligns its patch. Corners (Shi-Tomasi, 6 px apart) cover the overlap evenly where keypoint
+    inliers cluster, and an uneven spread with the two frames' different keystone turns into a
+    rotation bias of the link. Returns the tracked pairs (new, old), full-resolution px.
+    """
+    corners = cv2.goodFeaturesToTrack(new_gray, max_corners, 0.005, 6, blockSize=7)
+    if corners is None:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    src = corners.reshape(-1, 2).astype(np.float64)
+    guess = _apply(motion, src)
+    h, w = old_gray.shape[:2]
+    m = window_px / 2 + 2
+    inside = (guess[:, 0] >= m) & (guess[:, 0] <= w - 1 - m) & (guess[:, 1] >= m) & (guess[:, 1] <= h - 1 - m)
+    return refine_pairs(new_gray, old_gray, src[inside], guess[inside], window_px)
+
+
 def _lift_contrast(small: np.ndarray, p: RegisterParams) -> np.ndarray:
     """A dull frame (under-exposed, wet, smooth) stretched linearly to the usual local contrast.
 

@@ -26,9 +26,9 @@ from vision.blend import BlendParams, FrontierBlender
 from vision.bundle_adjust import Link, adjust_window, adjust_window_mounts
 from vision.camera_model import CameraModel
 from vision.enhance import EnhanceParams, enhance
-from vision.mount import MountModel, MountPrior, fit_link
+from vision.mount import MountModel, MountPrior, fit_link, keystone_free_link
 from vision.rectify import Rectifier
-from vision.register import Features, Registrar, RegisterParams, apply_h, fit_rigid, refine_pairs
+from vision.register import Features, Registrar, RegisterParams, apply_h, track
 from vision.weak_texture import DenseParams, register_dense
 from vision.strip_store import STRIP_DIR, StripStore
 from vision.types import StripStretch
@@ -48,6 +48,7 @@ FINE_FEATURES = 2000
 FINE_RADIUS_PX = 10.0
 LINK_POINTS = 60                # inlier pairs a link keeps for the bundle adjustment
 FINE_LINK_POINTS = 400          # the fine link's (it carries the chain's heading)
+TRACK_LINK_POINTS = 1500         # a tracked link's (stitch.keyframe_link_track_px): all of them, it holds the heading alone
 FINE_LINK_WEIGHT = 1.0 / 0.57   # its keypoints are located ~register_scale / FINE_SCALE as noisily
 # weak texture (a keyframe link with < 3 * min_inliers keypoint inliers): the few low-contrast
 # keypoints are located to ~1 px and their links carry 1-2 mrad of rotation error each; the dense
@@ -92,7 +93,7 @@ class _Ref:
     features: Features
     by_image: bool = True        # placed by image registration (not odometry)
     fine: Features | None = None # finer keypoints, keyframes only (FINE_SCALE)
-    gray: np.ndarray | None = None  # its BEV, keyframes only, while the fine link's pairs are refined
+    gray: np.ndarray | None = None  # its BEV, keyframes only, while keyframe links are tracked
     pitch_rad: float = 0.0       # mount estimate (vision.mount)
     height_m: float = 0.0
 
@@ -384,8 +385,8 @@ class Stitcher:
                 if fr.ok:
                     T, inliers, src, dst = fr.rigid, fr.inliers, fr.src, fr.dst
                     fine_link = True
-                    if self.cfg.fine_link_refine_px and r.gray is not None:
-                        s2, d2 = refine_pairs(gray, r.gray, src, dst, self.cfg.fine_link_refine_px)
+                    if self.cfg.keyframe_link_track_px and r.gray is not None:
+                        s2, d2 = track(gray, r.gray, T, self.cfg.keyframe_link_track_px)
                         if len(s2) >= self.cfg.min_inliers:
                             src, dst, refined = s2, d2, True
             # keypoint pairs: the rigid motion with this frame's mount pitch and height (or with
@@ -394,13 +395,8 @@ class Stitcher:
                 lf = fit_link(self.mount, src, dst, T, r.pitch_rad, r.height_m, self.mount_prior, free=solve)
                 T, pitch, height = lf.rigid, lf.pitch_rad, lf.height_m
             elif refined:
-                # refined pairs show the link's own keystone (the two frames' pitch and height): fit it,
-                # and correct this link's pairs only, so the adjustment's rigid fit of them keeps the
-                # rotation without it; the frame itself keeps the calibrated mount (mount_solve is off)
-                lf = fit_link(self.mount, src, dst, T, 0.0, 0.0, self.mount_prior, free=True)
-                fp, fh = self.mount.flows(src)
-                src = src + lf.pitch_rad * fp + lf.height_m * fh
-                T = fit_rigid(src, dst)
+                # tracked pairs show the link's own keystone: taken out of this link's pairs only
+                src, T = keystone_free_link(self.mount, src, dst, T, self.mount_prior)
         else:
             # rung 5: odometry plus heading, from the newest placed frame
             rung, r, inliers, src = "odometry", self._last, 0, None
@@ -414,8 +410,8 @@ class Stitcher:
         if src is not None:
             # the keyframe-to-keyframe link carries the chain's heading: all its pairs, at their
             # precision, so the adjustment refines the leaves without blurring the chain
-            win.links.append(self._link(r.index, src, dst, FINE_LINK_POINTS if fine_link else LINK_POINTS,
-                                        FINE_LINK_WEIGHT if fine_link else 1.0))
+            points = TRACK_LINK_POINTS if refined else FINE_LINK_POINTS if fine_link else LINK_POINTS
+            win.links.append(self._link(r.index, src, dst, points, FINE_LINK_WEIGHT if fine_link else 1.0))
         self._window.append(win)
         if feats is None:
             return Placement(index, t_ns, H, fallback=True, reason=reason, rung=rung)
@@ -493,7 +489,7 @@ class Stitcher:
 
     def _keep_gray(self, gray: np.ndarray | None) -> np.ndarray | None:
         """A keyframe's BEV, kept only while its fine link's pairs are to be refined."""
-        return gray if self.cfg.fine_link_refine_px and self.cfg.fine_keyframe_link and self._gate_open else None
+        return gray if self.cfg.keyframe_link_track_px and self.cfg.fine_keyframe_link and self._gate_open else None
 
     def _paint(self, pl: Placement, bev: np.ndarray) -> None:
         c0, c1 = self.paint_cols
