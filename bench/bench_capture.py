@@ -43,7 +43,7 @@ def _rss_mb() -> float:
 
 
 def _config(distance_m: float, speed_mps: float, fps: float, out: Path):
-    from rover.config import load_config
+    from core.config import load_config
     return load_config(None, {
         "vision": {"enabled": False},
         "camera": {"width": 800, "height": 600, "fps": fps},

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rover.config import DetectConfig
+from core.config import DetectConfig
 from vision.model_files import SHIPPED_MODEL
 from vision.datasplit import dataset_for, labelled_pairs
 from vision.scoring import evaluate_pairs, read_pair

@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def make_run(work: Path, distance_m: float, name: str) -> Path:
     """A rendered and stitched bundle (kept in ``work`` to be reused by a later bench run)."""
     from drivers.sim.offline import render_bundle
-    from rover.config import load_config
+    from core.config import load_config
     from vision.cli import stitch_bundle
     b = work / name
     if (b / "strip" / "strip.json").exists():

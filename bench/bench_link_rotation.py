@@ -31,7 +31,7 @@ def link_errors(bundle: Path, out: Path, track_px: int = 25) -> np.ndarray:
     cv2.setNumThreads(1)
     from drivers.sim.truth import load_truth
     from rover.bundle import BundleReader
-    from rover.config import RoverConfig
+    from core.config import RoverConfig
     from vision.cli import odometry_at
     from vision.mount import keystone_free_link
     from vision.register import track

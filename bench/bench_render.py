@@ -31,7 +31,7 @@ from drivers.sim.offline import VirtualClock, render_bundle  # noqa: E402
 from drivers.sim.render import CameraPose, GroundRenderer    # noqa: E402
 from drivers.sim.road import VirtualRoad                     # noqa: E402
 from drivers.sim.vehicle import SimVehicle                   # noqa: E402
-from rover.config import load_config                         # noqa: E402
+from core.config import load_config                         # noqa: E402
 from vision.camera_model import camera_axes_in_vehicle, rot_z  # noqa: E402
 
 

@@ -32,7 +32,7 @@ import numpy as np
 
 def bundle_for(work: Path, distance_m: float) -> Path:
     from drivers.sim.offline import render_bundle
-    from rover.config import RoverConfig
+    from core.config import RoverConfig
     out = work / f"run_{distance_m:g}m"
     if (out / "done").exists():
         return Path((out / "done").read_text())
@@ -70,7 +70,7 @@ def measure_ours(bundle: Path, localise: bool) -> dict:
     cv2.setNumThreads(1)
     from drivers.sim.truth import load_truth
     from rover.bundle import BundleReader
-    from rover.config import RoverConfig
+    from core.config import RoverConfig
     from vision.cli import odometry_at
     from vision.register import apply_h
     from vision.stitch import Stitcher
@@ -156,7 +156,7 @@ def measure_peer(bundle: Path, distance_m: float, mode: str) -> dict:
     cv2.setNumThreads(1)
     from drivers.sim.truth import load_truth
     from rover.bundle import BundleReader
-    from rover.config import RoverConfig
+    from core.config import RoverConfig
     from vision.rectify import Rectifier
     rd = BundleReader(bundle)
     cam, frames = rd.camera(), rd.frames()
@@ -190,7 +190,7 @@ def measure_peer(bundle: Path, distance_m: float, mode: str) -> dict:
 
 def condition_bundle(work: Path, length_m: float, cond, gyro: bool = False, road_seed: int | None = None) -> Path:
     from drivers.sim.offline import render_bundle
-    from rover.config import RoverConfig
+    from core.config import RoverConfig
     seed_tag = "" if road_seed is None else f"_seed{road_seed}"
     out = work / f"cond_{length_m:g}m{'_gyro' if gyro else ''}{seed_tag}" / cond.name
     if (out / "done").exists():
@@ -236,7 +236,7 @@ def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: b
     cv2.setNumThreads(1)
     from drivers.sim.truth import load_truth
     from rover.bundle import BundleReader
-    from rover.config import RoverConfig
+    from core.config import RoverConfig
     from vision.cli import odometry_at
     from vision.stitch import Stitcher
     rd = BundleReader(bundle)

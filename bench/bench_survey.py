@@ -48,7 +48,7 @@ def road_overrides(seed: int | None = None, sparse: bool = False) -> dict:
 
 def render(out: Path, length_m: float, seed: int | None = None, sparse: bool = False) -> None:
     from drivers.sim.offline import render_bundle
-    from rover.config import load_config
+    from core.config import load_config
     from vision.cli import stitch_bundle
     cfg = load_config(None, {"sim": {"road": {"length_m": length_m + 3, **road_overrides(seed, sparse)}}})
     render_bundle(cfg, out, length_m)

@@ -1,5 +1,5 @@
 # The rover's configuration: every key, its default and what it means.
-# Loaded by `rover run --config FILE` into validated dataclasses (rover/config.py):
+# Loaded by `rover run --config FILE` into validated dataclasses (core/config.py):
 # an unknown key, a wrong type or an out-of-range value stops the daemon with the
 # key and this file named. Any key can be overridden on the command line, e.g.
 # `rover run --config config/rover.yaml --run.speed-mps 0.4`.

@@ -15,7 +15,7 @@ import threading
 import time
 
 from drivers.base import OperatorEvent, OperatorInput, drain
-from rover.config import ButtonConfig
+from core.config import ButtonConfig
 from core.errors import HardwareError
 from rover.pi_imports import explain_import_failure
 

@@ -25,7 +25,7 @@ system expects (the simulated camera uses the same convention).
 from __future__ import annotations
 
 from drivers.base import Camera, Frame
-from rover.config import RoverConfig
+from core.config import RoverConfig
 from core.errors import BundleError, CameraError, CameraStallError
 from rover.pi_imports import explain_import_failure
 from vision.camera_model import CameraModel

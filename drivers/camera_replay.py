@@ -15,7 +15,7 @@ from typing import Callable
 
 from drivers.base import Camera, Frame
 from rover.bundle import BundleReader
-from rover.config import RoverConfig
+from core.config import RoverConfig
 from core.errors import BundleError, CameraError, CameraStallError
 from vision.camera_model import CameraModel
 

@@ -25,7 +25,7 @@ from drivers.sim.road import VirtualRoad
 from drivers.sim.sensor import NOMINAL_EXPOSURE, SensorNoise, ShadowField, Vibration
 from drivers.sim.truth import TruthWriter
 from drivers.sim.vehicle import SimVehicle
-from rover.config import RoverConfig
+from core.config import RoverConfig
 from core.errors import CameraError, CameraStallError
 from vision.camera_model import CameraModel
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 from drivers.base import Camera, MotorController, OperatorEvent, OperatorInput
-from rover.config import RoverConfig
+from core.config import RoverConfig
 from core.errors import ConfigError
 
 log = logging.getLogger(__name__)

@@ -15,7 +15,7 @@ import math
 from typing import Protocol
 
 from drivers.base import Odometry, Pose
-from rover.config import PoseConfig
+from core.config import PoseConfig
 from core.errors import ConfigError, ProtocolError
 
 

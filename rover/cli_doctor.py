@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from rover.config import load_config
+from core.config import load_config
 from rover.doctor import FAIL, System, run_checks
 
 

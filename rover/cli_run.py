@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from rover.bundle_repair import rehash_bundle
-from rover.config import RoverConfig, load_config
+from core.config import RoverConfig, load_config
 from core.configschema import add_overrides, apply_overrides
 from rover.daemon import Daemon
 from core.errors import ConfigError, StateError

@@ -12,12 +12,12 @@ from typing import Any, get_args, get_origin, get_type_hints
 
 import yaml
 
-from rover.config import RoverConfig
+from core.config import RoverConfig
 from core.configschema import to_dict
 
 HEADER = """\
 # The rover's configuration: every key, its default and what it means.
-# Loaded by `rover run --config FILE` into validated dataclasses (rover/config.py):
+# Loaded by `rover run --config FILE` into validated dataclasses (core/config.py):
 # an unknown key, a wrong type or an out-of-range value stops the daemon with the
 # key and this file named. Any key can be overridden on the command line, e.g.
 # `rover run --config config/rover.yaml --run.speed-mps 0.4`.

@@ -21,7 +21,7 @@ from typing import Callable
 
 from drivers.base import Frame, OperatorEvent
 from drivers.factory import Hardware, open_hardware
-from rover.config import RoverConfig, config_to_dict
+from core.config import RoverConfig, config_to_dict
 from core.errors import ModelError, MotorLinkLostError
 from rover.motor_loop import MotorLoop
 from rover.notify import NullNotifier, check_watchdog_margin

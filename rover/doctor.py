@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from rover.config import RoverConfig
+from core.config import RoverConfig
 from core.errors import ConfigError, RoverError
 from rover.notify import check_watchdog_margin
 

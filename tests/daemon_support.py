@@ -6,7 +6,7 @@ import threading
 import time
 from pathlib import Path
 
-from rover.config import load_config
+from core.config import load_config
 from rover.daemon import Daemon
 from rover.notify import SdNotifier
 

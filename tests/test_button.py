@@ -7,7 +7,7 @@ import time
 import pytest
 
 from drivers.button import EVENT_QUEUE_LEN, ButtonInput, MockButtonInput
-from rover.config import ButtonConfig
+from core.config import ButtonConfig
 from core.errors import HardwareError
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from drivers.camera_picamera2 import Picamera2Camera
-from rover.config import load_config
+from core.config import load_config
 from core.errors import CameraError, CameraStallError
 from vision.camera_model import CameraModel
 

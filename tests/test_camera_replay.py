@@ -11,7 +11,7 @@ import pytest
 from drivers.camera_replay import ReplayCamera
 from drivers.sim.offline import render_bundle
 from rover.bundle import BundleReader
-from rover.config import load_config
+from core.config import load_config
 from core.errors import CameraError, CameraStallError
 
 SIM = {"camera": {"width": 160, "height": 120, "fps": 20.0},

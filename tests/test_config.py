@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from rover.cli import main as rover_main
-from rover.config import RoverConfig, load_config
+from core.config import RoverConfig, load_config
 from rover.config_doc import render
 
 REPO = Path(__file__).resolve().parents[1]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from rover.config import load_config
+from core.config import load_config
 from core.configschema import from_dict
 from core.errors import ConfigError
 from rover.upload.server import IngestConfig

@@ -6,7 +6,7 @@ import pytest
 from drivers.motor_serial import SerialMotorController
 from drivers.sim.motor_controller import SimMotorControllerServer
 from drivers.sim.vehicle import SimVehicle
-from rover.config import SimMotorConfig
+from core.config import SimMotorConfig
 from core.errors import MotorLinkLostError, StateError
 from rover.motor_loop import MotorLoop
 

@@ -37,7 +37,7 @@ def test_service_contract():
 
 
 def test_pi_config_writes_where_the_unit_allows():
-    from rover.config import load_config
+    from core.config import load_config
     cfg = load_config(UNIT.parents[1] / "config" / "pi.yaml")
     cp, _ = _unit()
     # a StateDirectory (created at start) and not a ReadWritePaths (which must exist already)

@@ -10,7 +10,7 @@ import numpy as np
 from vision.detector_calibration import load_decode_settings
 import pytest
 
-from rover.config import DetectConfig
+from core.config import DetectConfig
 from core.errors import ModelError, VisionError
 from vision.crack_measure import crack_length_px
 from vision.detect_worker import DETECTIONS_FILE, DetectWorker, rle_decode, rle_encode

@@ -7,7 +7,7 @@ import types
 import pytest
 
 from rover.cli import main as rover_main
-from rover.config import load_config
+from core.config import load_config
 from rover.doctor import (FAIL, OK, System, check_camera, check_clock, check_disk, check_uart, check_unit,
                           parse_timespan_s, run_checks)
 from drivers.sim.pty import PtyPair

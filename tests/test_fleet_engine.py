@@ -101,7 +101,7 @@ def cluster():
 def sim_bundle(tmp_path_factory):
     """A real (simulated, rendered) bundle: frames, odometry, no detections, stitched as the rover's would be."""
     from drivers.sim.offline import render_bundle
-    from rover.config import load_config
+    from core.config import load_config
     from vision.cli import stitch_bundle
     cfg = load_config(None, {"sim": {"road": {"length_m": 3.0}}, "camera": {"fps": 5.0}})
     b = render_bundle(cfg, tmp_path_factory.mktemp("sim") / "20261214T060000Z_sim01", 1.2)

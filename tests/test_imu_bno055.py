@@ -92,7 +92,7 @@ def test_failures_name_the_sensor():
 def test_factory_refuses_clearly_without_the_library():
     import contextlib
     from drivers.factory import SimParts, pose_factory
-    from rover.config import RoverConfig
+    from core.config import RoverConfig
     try:
         import adafruit_bno055  # noqa: F401
         pytest.skip("the Adafruit library is installed here")

@@ -78,7 +78,7 @@ def test_factory_builds_it_through_the_library_at_its_default_address(monkeypatc
     """A fake adafruit_bno08x/board pair: the factory opens the part at 0x4a (the default 0x28 is the
     BNO055's) and enables the game rotation vector; without the library a clear error."""
     from drivers.factory import SimParts, pose_factory
-    from rover.config import RoverConfig
+    from core.config import RoverConfig
     opened = {}
 
     class FakeI2C(Sensor):

@@ -12,7 +12,7 @@ from drivers.motor_protocol import Cmd, Status, encode
 from drivers.motor_serial import MotorCommandRefusedError, SerialMotorController
 from drivers.sim.motor_controller import SimMotorControllerServer
 from drivers.sim.vehicle import SimVehicle
-from rover.config import SimMotorConfig
+from core.config import SimMotorConfig
 from core.errors import MotorLinkLostError, ProtocolError, SerialLinkError
 
 

@@ -4,7 +4,7 @@ import sys
 
 import pytest
 
-from rover.config import ButtonConfig, load_config
+from core.config import ButtonConfig, load_config
 from core.errors import CameraError, HardwareError
 from rover.pi_imports import check_imports, explain_import_failure
 from vision.camera_model import CameraModel

@@ -9,7 +9,7 @@ from drivers.base import Odometry
 from drivers.pose import PoseEstimator, wrap_angle
 from drivers.sim.imu import SimImu
 from drivers.sim.vehicle import SimVehicle
-from rover.config import PoseConfig, SimMotorConfig
+from core.config import PoseConfig, SimMotorConfig
 from core.errors import ConfigError, ProtocolError
 
 

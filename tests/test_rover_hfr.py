@@ -180,7 +180,7 @@ def test_cli_exit_codes(tmp_path, capsys):
 def test_simulated_bundle_without_strip_is_stitched_first(tmp_path):
     """A real (simulated) minimal bundle: rover-hfr runs the stitcher, says so, finds the crack."""
     from drivers.sim.offline import render_bundle
-    from rover.config import load_config
+    from core.config import load_config
     cfg = load_config(None, {"sim": {"road": {"length_m": 3.0}}, "camera": {"fps": 5.0}})
     b = render_bundle(cfg, tmp_path / "20261214T060000Z_sim01", 0.8)
     msgs = []

@@ -14,7 +14,7 @@ from drivers.sim.road import VirtualRoad
 from drivers.sim.sensor import ShadowField
 from drivers.sim.truth import load_truth
 from drivers.sim.vehicle import SimVehicle
-from rover.config import RoverConfig, load_config
+from core.config import RoverConfig, load_config
 from core.errors import CameraError, CameraStallError
 from vision.camera_model import CameraModel
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from drivers.sim.conditions import Conditions, lane_change_heading, stop_schedule, table
-from rover.config import RoverConfig
+from core.config import RoverConfig
 from core.errors import ConfigError
 
 COND = Conditions("combined", fps=10.0, speed_mps=0.5, stops=((0.3, 0.5),), exposure_steps=((0.9, 0.5),),

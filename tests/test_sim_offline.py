@@ -9,7 +9,7 @@ import pytest
 from drivers.sim.offline import main, render_bundle
 from drivers.sim.truth import FRAME_COLS, load_truth
 from rover.bundle import BundleReader, check_bundle
-from rover.config import load_config
+from core.config import load_config
 from core.errors import BundleError, ConfigError
 
 OVER = {"camera": {"width": 256, "height": 192, "fps": 10.0},

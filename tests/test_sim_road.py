@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from drivers.sim.road import SHIPPED_PHOTOS, X_START_M, VirtualRoad
-from rover.config import SimRoadConfig
+from core.config import SimRoadConfig
 from core.errors import ConfigError
 
 

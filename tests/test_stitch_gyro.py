@@ -29,7 +29,7 @@ def _drive(tmp_path, gyro_sigma_rad, n=56):
     import cv2
     from drivers.sim.render import CameraPose, GroundRenderer
     from drivers.sim.road import VirtualRoad
-    from rover.config import load_config
+    from core.config import load_config
     from vision.camera_model import CameraModel
     from vision.stitch import Stitcher
     cfg = load_config(None, {"sim": {"road": {"length_m": 0.15 * n + 3.0, "width_m": 1.2, "seed": 11}}})

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from rover.config import RoverConfig
+from core.config import RoverConfig
 from vision.cli import stitch_bundle
 from vision.lighting import LightingParams, feature_mask, normalise
 from vision.register import apply_h

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rover.config import RoverConfig
+from core.config import RoverConfig
 from vision.bundle_adjust import Link, adjust_window, adjust_window_mounts, pose_to_matrix
 from vision.camera_model import CameraModel
 from vision.mount import MountModel, MountPrior, fit_link

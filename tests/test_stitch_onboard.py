@@ -7,7 +7,7 @@ import pytest
 
 from drivers.base import Frame, Odometry, Pose
 from rover.bundle import BundleReader
-from rover.config import RoverConfig
+from core.config import RoverConfig
 from core.errors import VisionError
 from vision.cli import odometry_at
 from vision.onboard import OnboardVision

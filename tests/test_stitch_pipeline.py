@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from rover.cli import main as rover_main
-from rover.config import RoverConfig
+from core.config import RoverConfig
 from core.errors import BundleError
 from vision.cli import stitch_bundle
 from vision.strip_store import StripStore

@@ -76,7 +76,7 @@ def test_simulated_frame_pairs_link_without_bias(tmp_path):
     import math
     from drivers.sim.render import CameraPose, GroundRenderer
     from drivers.sim.road import VirtualRoad
-    from rover.config import load_config
+    from core.config import load_config
     from vision.camera_model import CameraModel
     from vision.enhance import enhance
     from vision.stitch import Stitcher

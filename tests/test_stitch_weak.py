@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from drivers.sim.conditions import Conditions
-from rover.config import RoverConfig
+from core.config import RoverConfig
 from vision.cli import stitch_bundle
 
 DIST_M = 2.5

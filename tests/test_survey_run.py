@@ -12,7 +12,7 @@ from tools import hfr as H
 @pytest.fixture(scope="module")
 def sim_run(tmp_path_factory):
     from drivers.sim.offline import render_bundle
-    from rover.config import load_config
+    from core.config import load_config
     cfg = load_config(None, {"sim": {"road": {"length_m": 4.5, "crack_width_mm": [0.5, 15.0], "longitudinal_cracks": 3}},
                              "camera": {"fps": 5.0}})
     b = render_bundle(cfg, tmp_path_factory.mktemp("sim") / "20261215T060000Z_sim02", 2.5)

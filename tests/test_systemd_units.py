@@ -48,7 +48,7 @@ def test_writable_paths_exist_on_first_boot(name):
 
 
 def test_daemon_and_uploader_share_the_runs_folder():
-    from rover.config import load_config
+    from core.config import load_config
     out_dir = str(load_config(UNITS.parent / "config" / "pi.yaml").run.out_dir)
     for name in ("rover.service", "rover-upload.service"):
         assert out_dir in _state_dirs(_sections(UNITS / name)["Service"]), name

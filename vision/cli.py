@@ -50,7 +50,7 @@ def stitch_bundle(bundle: str | Path, cfg=None, progress: bool = False, debug=No
     complete, so a failure never loses a strip already there.
     """
     from rover.bundle import BundleReader
-    from rover.config import load_config
+    from core.config import load_config
     from vision.stitch import Stitcher
 
     root = Path(bundle)

@@ -23,7 +23,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from rover.config import DetectConfig
+from core.config import DetectConfig
 from core.errors import VisionError
 from vision.crack_measure import crack_length_px, is_speck
 from vision.mask_codec import probability_encode, rle_decode, rle_encode  # noqa: F401 (rle_decode: re-exported)

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Callable
 
 from drivers.base import Frame, Odometry, Pose
-from rover.config import RoverConfig
+from core.config import RoverConfig
 from core.errors import VisionError
 from vision.camera_model import CameraModel
 from vision.stitch import Placement, Stitcher

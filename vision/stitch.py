@@ -19,7 +19,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from rover.config import StitchConfig
+from core.config import StitchConfig
 from core.errors import VisionError
 from vision import georef
 from vision.blend import BlendParams, FrontierBlender

@@ -19,7 +19,7 @@ import numpy as np
 
 from drivers.sim.road import VirtualRoad
 from drivers.sim.sensor import ShadowField
-from rover.config import RoverConfig
+from core.config import RoverConfig
 from core.errors import ConfigError
 
 LOW_TEXTURE_CONTRAST = 0.2      # share of the texture's contrast left on a fresh, smooth surface

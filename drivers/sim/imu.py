@@ -14,7 +14,7 @@ import threading
 import numpy as np
 
 from drivers.sim.vehicle import SimVehicle
-from rover.config import PoseConfig
+from core.config import PoseConfig
 from core.errors import ConfigError
 
 _WALK_STEP_S = 1.0          # the bias rate random-walks once per simulated second

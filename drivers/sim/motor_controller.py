@@ -23,7 +23,7 @@ from drivers.motor_protocol import (Cmd, Decoder, NackCode, Packet, Status, ack_
                                     encode, nack_payload, odometry_payload, parse_speed)
 from drivers.sim.pty import PtyPair
 from drivers.sim.vehicle import SimVehicle
-from rover.config import SimMotorConfig
+from core.config import SimMotorConfig
 from core.errors import HardwareError, ProtocolError
 
 log = logging.getLogger(__name__)

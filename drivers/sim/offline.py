@@ -26,7 +26,7 @@ import numpy as np
 from drivers.camera_sim import SimCamera
 from drivers.sim.vehicle import SimVehicle
 from rover.bundle import write_manifest
-from rover.config import RoverConfig, load_config
+from core.config import RoverConfig, load_config
 from rover.session import utc_iso, utc_now
 from core.errors import BundleError, ConfigError, RoverError
 

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from drivers.sim.cracks import Crack, generate_cracks, paint_cracks
-from rover.config import SimRoadConfig
+from core.config import SimRoadConfig
 from core.errors import ConfigError
 
 X_START_M = -2.0

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from drivers.sim.road import VirtualRoad
-from rover.config import SimCameraConfig
+from core.config import SimCameraConfig
 
 SHADOW_MM = 10.0                # resolution of the shadow field
 SHADOW_DEPTH = 0.55             # light lost in a shadow

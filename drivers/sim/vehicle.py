@@ -16,7 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-from rover.config import SimMotorConfig
+from core.config import SimMotorConfig
 
 
 @dataclass(frozen=True)
