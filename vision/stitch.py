@@ -186,7 +186,6 @@ class Stitcher:
         self._good: _Ref | None = None         # newest frame placed by image registration
         self._odo_prev: float | None = None    # odometry of the previous frame (measured motion)
         self._steps: deque[float] = deque(maxlen=MOUNT_STEP_FRAMES)   # recent motion per frame, m
-        self._gate_open = True                 # chain_min_frames_per_keyframe is met (see _frames_per_keyframe_ok)
         # frames registered to the current keyframe since it became one (stitch.cross_links); only the
         # adjustment window's can be linked, so no more are kept (each holds its keypoints)
         self._between: deque[_Ref] = deque(maxlen=cfg.ba_window)
@@ -304,8 +303,8 @@ class Stitcher:
                 return Placement(index, t_ns, None, reason=note + (problem or "no features") + "; waiting for a usable first frame",
                                  rung="skipped")
             H = self.H0.copy()
-            self._ref = self._last = self._good = _Ref(index, t_ns, odo_m, heading_rad, H, feats, fine=self._fine(gray),
-                                                       gray=self._keep_gray(gray))
+            self._ref = self._last = self._good = _Ref(index, t_ns, odo_m, heading_rad, H, feats, fine=self._fine(gray, True),
+                                                       gray=self._keep_gray(gray, True))
             self._window.append(_Win(index, t_ns * 1e-9, H, gyro_rad=self._gyro_now if self._gyro_sigma else None,
                                      mount_free=self.cfg.mount_solve))
             return Placement(index, t_ns, H, inliers=len(feats.xy), rung="first")
@@ -360,8 +359,8 @@ class Stitcher:
                     moved = float(np.linalg.norm(apply_h(T, np.array([self.centre_px])) - np.array([self.centre_px])))
                     self._odo_k = float(np.clip(0.9 * self._odo_k + 0.1 * moved / d_odo, 0.9, 1.1))
         step = max(0.0, (odo_m - self._odo_prev) * self._odo_k) if self._odo_prev is not None else 0.0
-        self._gate_open = self._frames_per_keyframe_ok(step)
-        solve = self.cfg.mount_solve and self._gate_open
+        gate = self._frames_per_keyframe_ok(step)       # the mount solve and fine link apply at this motion
+        solve = self.cfg.mount_solve and gate
         kf = self._ref
         travelled = abs(odo_m - kf.odo_m) * self._odo_k
         if placed is not None:
@@ -380,7 +379,7 @@ class Stitcher:
                     weak, weak_dense = travelled + step > self._weak_travel_m, True
             promote = (travelled >= self.cfg.keyframe_m or travelled + step > self._keyframe_travel_m or weak
                        or self._overlap(kf, odo_m) < MIN_REGISTER_OVERLAP)
-            if promote and not weak_dense and r.fine is not None and (fine := self._fine(gray)) is not None:
+            if promote and not weak_dense and r.fine is not None and (fine := self._fine(gray, gate)) is not None:
                 fr = self.fine.register(fine, r.fine, T, self.centre_px)
                 if fr.ok:
                     T, inliers, src, dst = fr.rigid, fr.inliers, fr.src, fr.dst
@@ -419,8 +418,8 @@ class Stitcher:
                    pitch_rad=pitch, height_m=height)
         if placed is not None:
             if promote:
-                new.fine = fine if fine is not None else self._fine(gray)
-                new.gray = self._keep_gray(gray)
+                new.fine = fine if fine is not None else self._fine(gray, gate)
+                new.gray = self._keep_gray(gray, gate)
                 if self.cfg.cross_links:
                     self._cross_link(new, win, kf)
                 self._ref = new
@@ -431,7 +430,7 @@ class Stitcher:
         else:
             good = self._good if self._good is not None else kf
             if (1.0 - (abs(odo_m - good.odo_m) * self._odo_k + step) / self._footprint_m) < MIN_REGISTER_OVERLAP:
-                new.fine, new.gray = self._fine(gray), self._keep_gray(gray)
+                new.fine, new.gray = self._fine(gray, gate), self._keep_gray(gray, gate)
                 self._ref = new
         self._last = new
         return Placement(index, t_ns, paint, inliers=inliers, fallback=fallback, reason=reason, rung=rung,
@@ -483,13 +482,14 @@ class Stitcher:
         d = register_dense(dn, do, predicted, self.centre_px, self._weak_params)
         return d if d.ok else None
 
-    def _fine(self, gray: np.ndarray | None) -> Features | None:
-        """Finer keypoints of a keyframe (StitchConfig.fine_keyframe_link), else None."""
-        return self.fine.detect(gray) if gray is not None and self.cfg.fine_keyframe_link and self._gate_open else None
+    def _fine(self, gray: np.ndarray | None, gate: bool) -> Features | None:
+        """Finer keypoints of a keyframe (StitchConfig.fine_keyframe_link) while ``gate`` (enough frames
+        per keyframe) holds, else None."""
+        return self.fine.detect(gray) if gray is not None and self.cfg.fine_keyframe_link and gate else None
 
-    def _keep_gray(self, gray: np.ndarray | None) -> np.ndarray | None:
-        """A keyframe's BEV, kept only while its fine link's pairs are to be refined."""
-        return gray if self.cfg.keyframe_link_track_px and self.cfg.fine_keyframe_link and self._gate_open else None
+    def _keep_gray(self, gray: np.ndarray | None, gate: bool) -> np.ndarray | None:
+        """A keyframe's BEV, kept only while its keyframe link is to be tracked (keyframe_link_track_px)."""
+        return gray if self.cfg.keyframe_link_track_px and self.cfg.fine_keyframe_link and gate else None
 
     def _paint(self, pl: Placement, bev: np.ndarray) -> None:
         c0, c1 = self.paint_cols
