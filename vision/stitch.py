@@ -26,6 +26,7 @@ from vision.blend import BlendParams, FrontierBlender
 from vision.bundle_adjust import Link, adjust_window, adjust_window_mounts
 from vision.camera_model import CameraModel
 from vision.enhance import EnhanceParams, enhance
+from vision.frame_quality import FrameQuality
 from vision.mount import MountModel, MountPrior, fit_link, keystone_free_link
 from vision.rectify import Rectifier
 from vision.register import Features, Registrar, RegisterParams, apply_h, track
@@ -39,7 +40,6 @@ PLACEMENT_COLUMNS = ["index", "t_ns"] + [f"h{r}{c}" for r in range(3) for c in r
 RUNGS = ("keyframe", "previous", "wide", "dense", "odometry")
 KEYFRAME_MIN_OVERLAP = 0.25     # share of the footprint length the next frame must share with the keyframe
 MIN_REGISTER_OVERLAP = 0.2      # below this a frame is not even tried against a reference
-BLUR_ANISOTROPY = 0.4          # along/across gradient energy below which a dull frame is motion blur
 WIDE_SEARCH = 3.0               # rung 3: search radius and allowed disagreement, times the normal ones
 # the keyframe-to-keyframe link carries the chain's heading: it is registered again on finer
 # keypoints (more of them, at a higher resolution) seeded by the first match; ~2x less rotation noise
@@ -119,29 +119,6 @@ def gyro_bias(hist) -> float | None:
     return float(np.polyfit(a[:, 0] - a[0, 0], a[:, 1] - a[:, 2], 1)[0])
 
 
-def quality_problem(gray: np.ndarray) -> str:
-    """Why a frame is unusable for painting and registration, or '' when it is fine."""
-    small = gray[::4, ::4]
-    if float(small.std()) < 4.0:
-        return "blank frame (no texture)"
-    if float(((small >= 250) | (small <= 5)).mean()) > 0.6:
-        return "over- or under-exposed frame"
-    return ""
-
-
-def sharpness(gray: np.ndarray) -> float:
-    return float(cv2.Laplacian(gray[::2, ::2], cv2.CV_32F).var())
-
-
-def along_across(gray: np.ndarray) -> float:
-    """Gradient energy along travel (BEV columns) over across it: motion blur drives it towards 0,
-    a smooth surface (low sharpness too) keeps it near 1."""
-    g = gray[::2, ::2].astype(np.float32)
-    gu = cv2.Sobel(g, cv2.CV_32F, 1, 0)
-    gv = cv2.Sobel(g, cv2.CV_32F, 0, 1)
-    return float(gu.var() / max(float(gv.var()), 1e-6))
-
-
 class Stitcher:
     def __init__(self, cfg: StitchConfig, camera: CameraModel, bundle_dir: str | Path,
                  on_stretch: Callable[[StripStretch], None] | None = None,
@@ -199,7 +176,7 @@ class Stitcher:
         self._last_t_ns: int | None = None
         self._last_index: int | None = None
         self._odo_k = 1.0                                    # strip px per odometry px, learnt
-        self._sharp = deque(maxlen=30)
+        self.quality = FrameQuality()
         self._resid = deque(maxlen=30)
         self._window: deque[_Win] = deque(maxlen=cfg.ba_window)
         self._gyro_sigma = gyro_sigma_rad
@@ -259,13 +236,7 @@ class Stitcher:
         bev = self.rect.warp(enhanced)                                       # 2+3 undistort + rectify
         gray = cv2.cvtColor(bev, cv2.COLOR_BGR2GRAY)
         self._hook("bev", index, bev)
-        problem = quality_problem(gray)
-        sharp = sharpness(gray) if not problem else 0.0
-        if not problem and len(self._sharp) >= 5 and sharp < 0.3 * float(np.median(self._sharp)) \
-                and along_across(gray) < BLUR_ANISOTROPY:
-            problem = "motion blur (sharpness {:.0f} vs median {:.0f})".format(sharp, float(np.median(self._sharp)))
-        if not problem:
-            self._sharp.append(sharp)
+        problem = self.quality.check(gray)                                  # (check)
         feats = self.registrar.detect(gray) if not problem else None
         pl = self._place(index, t_ns, odo_distance_m, heading_rad, feats, problem, note, gray)   # 4 register
         self._odo_prev = odo_distance_m
