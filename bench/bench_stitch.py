@@ -267,7 +267,7 @@ def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: b
     if chain_gate is not None:        # the gate alone (it switches the fine link; the mount solve stays as set)
         cfg.chain_min_frames_per_keyframe = chain_gate
     apply_overrides(cfg, overrides)
-    # a bundle with the simulated gyro's pose.csv: the stitcher fuses its rotation (vision.stitch, GYRO_*)
+    # a bundle with the simulated gyro's pose.csv: the stitcher fuses its rotation (vision.gyro_fusion)
     gyro_kw = {"gyro_sigma_rad": RoverConfig().pose.sim_imu_noise_rad} if pose is not None and gyro_fusion else {}
     with Stitcher(cfg, cam, out, **gyro_kw) as st:
         for k, rec in enumerate(frames):

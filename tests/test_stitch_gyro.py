@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from vision.stitch import GYRO_MIN_HISTORY_S, gyro_bias
+from vision.gyro_fusion import GYRO_MIN_HISTORY_S, gyro_bias
 
 
 def test_gyro_bias_is_the_rate_of_gyro_minus_chain():

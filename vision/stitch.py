@@ -27,6 +27,7 @@ from vision.bundle_adjust import Link, adjust_window, adjust_window_mounts
 from vision.camera_model import CameraModel
 from vision.enhance import EnhanceParams, enhance
 from vision.frame_quality import FrameQuality
+from vision.gyro_fusion import GyroFusion
 from vision.mount import MountModel, MountPrior, fit_link, keystone_free_link
 from vision.rectify import Rectifier
 from vision.register import Features, Registrar, RegisterParams, apply_h, track
@@ -55,13 +56,7 @@ FINE_LINK_WEIGHT = 1.0 / 0.57   # its keypoints are located ~register_scale / FI
 # matcher over the whole overlap carries 0.2-0.4 mrad up to ~0.2 m (bench/RESULTS.md, session 7), so
 # such frames link densely to the keyframe, which moves on only at this share of the footprint
 WEAK_KEYFRAME_TRAVEL = 0.4
-# a gyro (the heading passed to add, with Stitcher(gyro_sigma_rad=...)): its rotation between the two
-# frames of every link is a prior on that link's rotation in the windowed adjustment. Not its absolute
-# heading: a gyro's bias (1-2e-4 rad/s in the simulator, walking) makes that drift by tens of mrad;
-# the bias is estimated as the slope of gyro - chain heading over the last GYRO_BIAS_WINDOW_S of
-# adjusted frames, and no prior is used before GYRO_MIN_HISTORY_S of them
-GYRO_BIAS_WINDOW_S = 80.0
-GYRO_MIN_HISTORY_S = 10.0
+# a gyro (the heading passed to add, with Stitcher(gyro_sigma_rad=...)): vision.gyro_fusion
 MOUNT_STEP_FRAMES = 15          # the motion per frame that gates the mount solve and fine link: median of this many
 MOUNT_HOLD = 100.0              # prior weight, times the vibration prior's, of a mount that is not solved
 DebugHook = Callable[[str, int, np.ndarray], None]     # (stage, frame index, image)
@@ -108,15 +103,6 @@ class _Win:
     height_m: float = 0.0
     gyro_rad: float | None = None                # the gyro's heading (unwrapped, in strip rotation sense)
     mount_free: bool = False                     # its mount is solved (else held at the calibration)
-
-
-def gyro_bias(hist) -> float | None:
-    """Rate (rad/s) of gyro minus chain heading over ``hist`` [(t_s, gyro, chain), ...], or None
-    when it spans less than GYRO_MIN_HISTORY_S."""
-    if len(hist) < 3 or hist[-1][0] - hist[0][0] < GYRO_MIN_HISTORY_S:
-        return None
-    a = np.asarray(hist, dtype=np.float64)
-    return float(np.polyfit(a[:, 0] - a[0, 0], a[:, 1] - a[:, 2], 1)[0])
 
 
 class Stitcher:
@@ -179,15 +165,13 @@ class Stitcher:
         self.quality = FrameQuality()
         self._resid = deque(maxlen=30)
         self._window: deque[_Win] = deque(maxlen=cfg.ba_window)
-        self._gyro_sigma = gyro_sigma_rad
-        self._gyro_raw: float | None = None                 # last heading given (wrapped)
-        self._gyro_now = 0.0                                 # unwrapped, in the strip's rotation sense
-        self._gyro_hist: deque = deque()                     # (t_s, gyro, chain heading) of adjusted frames
-        self._chain_last: float | None = None
         # the strip's rotation sense against the heading's (the BEV's v axis points to the right)
         R = self.rect.ground_to_bev @ np.array([[math.cos(1e-3), -math.sin(1e-3), 0], [math.sin(1e-3), math.cos(1e-3), 0],
                                                 [0, 0, 1.0]]) @ self.rect.bev_to_ground
         self._gyro_sign = 1.0 if math.atan2(R[1, 0], R[0, 0]) > 0 else -1.0
+        self.gyro = None if gyro_sigma_rad is None else \
+            GyroFusion(gyro_sigma_rad, self._gyro_sign, self.mount_prior.point_sigma_px)
+        self._gyro_now: float | None = None                # this frame's gyro heading (unwrapped), with a gyro
         self._traj: list[tuple[int, int, float, float]] = []   # index, t_ns, u, v (strip px)
         self._odo_first: float | None = None
         self._odo_last = 0.0
@@ -223,10 +207,8 @@ class Stitcher:
         if self._last_index is not None and index != self._last_index + 1:
             note += f"gap of {index - self._last_index - 1} frame(s) before this one; "
         self._last_t_ns, self._last_index = t_ns, index
-        if self._gyro_sigma is not None:
-            step = 0.0 if self._gyro_raw is None else (heading_rad - self._gyro_raw + math.pi) % (2 * math.pi) - math.pi
-            self._gyro_raw = heading_rad
-            self._gyro_now += self._gyro_sign * step
+        if self.gyro is not None:
+            self._gyro_now = self.gyro.read(heading_rad)
         if self._odo_first is None:
             self._odo_first = odo_distance_m
         self._odo_last = odo_distance_m
@@ -276,7 +258,7 @@ class Stitcher:
             H = self.H0.copy()
             self._ref = self._last = self._good = _Ref(index, t_ns, odo_m, heading_rad, H, feats, fine=self._fine(gray, True),
                                                        gray=self._keep_gray(gray, True))
-            self._window.append(_Win(index, t_ns * 1e-9, H, gyro_rad=self._gyro_now if self._gyro_sigma else None,
+            self._window.append(_Win(index, t_ns * 1e-9, H, gyro_rad=self._gyro_now,
                                      mount_free=self.cfg.mount_solve))
             return Placement(index, t_ns, H, inliers=len(feats.xy), rung="first")
         # the frames to register to, best first: the keyframe, the newest image-registered frame,
@@ -376,7 +358,7 @@ class Stitcher:
         H /= H[2, 2]
         paint = H @ self.mount.correction(pitch, height) if (pitch or height) else H
         win = _Win(index, t_ns * 1e-9, H, pitch_rad=pitch, height_m=height,
-                   gyro_rad=self._gyro_now if self._gyro_sigma else None, mount_free=solve)
+                   gyro_rad=self._gyro_now, mount_free=solve)
         if src is not None:
             # the keyframe-to-keyframe link carries the chain's heading: all its pairs, at their
             # precision, so the adjustment refines the leaves without blurring the chain
@@ -500,7 +482,7 @@ class Stitcher:
             return
         mp = self.mount_prior
         times = np.array([w.t_s for w in win])
-        priors = self._gyro_priors(win, links)
+        priors = self.gyro.priors(win, links) if self.gyro is not None else None
         if any(w.mount_free for w in win):
             # frames whose mount is not solved are held at the calibration by a stiff prior
             free = np.array([[1.0, 1.0] if w.mount_free else [MOUNT_HOLD, MOUNT_HOLD] for w in win])
@@ -513,7 +495,8 @@ class Stitcher:
                                   rot_priors=priors)
             mounts = np.zeros((len(win), 2))
         moved = max(float(np.abs(P[:2, 2] - w.H[:2, 2]).max()) for P, w in zip(poses, win))
-        self._gyro_history(win[0])      # before the window's poses change, either way
+        if self.gyro is not None:       # before the window's poses change, either way
+            self.gyro.record(win[0].t_s, win[0].gyro_rad, win[0].H)
         if not np.isfinite(moved) or moved > 10.0 or not np.isfinite(mounts).all():
             return          # a correction this large is not a refinement: keep the registrations
         for w, P, m in zip(win, poses, mounts):
@@ -529,34 +512,6 @@ class Stitcher:
             if idx in adjusted:
                 u, v = apply_h(adjusted[idx].H, self.rect.origin_bev[None, :2])[0]
                 self._traj[k] = (idx, t, float(u), float(v))
-
-    def _gyro_priors(self, win: list[_Win], links: list[Link]) -> list | None:
-        """Every link's rotation as the gyro saw it (bias removed), for the adjustment; None without a gyro."""
-        if self._gyro_sigma is None:
-            return None
-        bias = gyro_bias(self._gyro_hist)
-        if bias is None:
-            return None
-        wt = self.mount_prior.point_sigma_px / (math.sqrt(2.0) * self._gyro_sigma)    # a difference of two readings
-        out = []
-        for lk in links:
-            a, b = win[lk.i], win[lk.j]
-            if a.gyro_rad is not None and b.gyro_rad is not None:
-                out.append((lk.i, lk.j, (a.gyro_rad - b.gyro_rad) - bias * (a.t_s - b.t_s), wt))
-        return out or None
-
-    def _gyro_history(self, w: _Win) -> None:
-        """The oldest frame of an adjusted window is held from now on: its gyro and chain heading
-        go into the bias estimate."""
-        if self._gyro_sigma is None or w.gyro_rad is None or (self._gyro_hist and w.t_s <= self._gyro_hist[-1][0]):
-            return
-        th = math.atan2(w.H[1, 0], w.H[0, 0])
-        if self._chain_last is not None:
-            th = self._chain_last + (th - self._chain_last + math.pi) % (2 * math.pi) - math.pi
-        self._chain_last = th
-        self._gyro_hist.append((w.t_s, w.gyro_rad, th))
-        while self._gyro_hist and self._gyro_hist[-1][0] - self._gyro_hist[0][0] > GYRO_BIAS_WINDOW_S:
-            self._gyro_hist.popleft()
 
     def _emit_stretches(self, done_u: int, t_ns: int, final: bool = False) -> None:
         if self.on_stretch is None:
