@@ -205,6 +205,11 @@ def refine_pairs(new_gray: np.ndarray, old_gray: np.ndarray, src: np.ndarray, ds
     return src[keep], moved[keep]
 
 
+CORNER_QUALITY = 0.005     # of the strongest corner's response: the road's faint texture counts
+CORNER_SPACING_PX = 6      # corners this far apart at least: ~1300 over a keyframe overlap
+CORNER_BLOCK_PX = 7
+
+
 def track(new_gray: np.ndarray, old_gray: np.ndarray, motion: np.ndarray, window_px: int = 25,
           max_corners: int = 4000) -> tuple[np.ndarray, np.ndarray]:
     """Pairs new frame -> old frame found by tracking the new frame's corners into the old one.
@@ -214,7 +219,7 @@ def track(new_gray: np.ndarray, old_gray: np.ndarray, motion: np.ndarray, window
     inliers cluster, and an uneven spread with the two frames' different keystone turns into a
     rotation bias of the link. Returns the tracked pairs (new, old), full-resolution px.
     """
-    corners = cv2.goodFeaturesToTrack(new_gray, max_corners, 0.005, 6, blockSize=7)
+    corners = cv2.goodFeaturesToTrack(new_gray, max_corners, CORNER_QUALITY, CORNER_SPACING_PX, blockSize=CORNER_BLOCK_PX)
     if corners is None:
         return np.zeros((0, 2)), np.zeros((0, 2))
     src = corners.reshape(-1, 2).astype(np.float64)
