@@ -206,24 +206,21 @@ def condition_bundle(work: Path, length_m: float, cond, gyro: bool = False, road
     return b
 
 
-def apply_overrides(cfg, overrides) -> None:
-    """``KEY=VALUE`` settings of the stitch config (--set), each value read as YAML and checked against
-    the key's type."""
-    import dataclasses
-    import yaml
-    fields = {f.name: f for f in dataclasses.fields(cfg)}
+def apply_overrides(cfg, overrides):
+    """The stitch config ``cfg`` with ``KEY=VALUE`` settings (--set), each value read as YAML and the
+    whole validated by the config schema (core.configschema: unknown keys, types and ranges)."""
+    from core.configschema import from_dict, safe_load_bounded, to_dict
+    from core.errors import ConfigError
+    data = to_dict(cfg)
     for item in overrides:
         key, sep, text = item.partition("=")
-        if not sep or key not in fields:
-            raise SystemExit(f"--set {item!r}: expected KEY=VALUE with KEY one of the stitch config's {sorted(fields)}")
-        value, old = yaml.safe_load(text), getattr(cfg, key)
-        if isinstance(old, bool):
-            ok = isinstance(value, bool)
-        else:
-            ok = not isinstance(value, bool) and isinstance(value, (int, float) if isinstance(old, float) else type(old))
-        if not ok:
-            raise SystemExit(f"--set {item!r}: {key} takes a {type(old).__name__}")
-        setattr(cfg, key, type(old)(value))
+        if not sep:
+            raise SystemExit(f"--set {item!r}: expected KEY=VALUE")
+        data[key] = safe_load_bounded(text, f"--set {key}", error=SystemExit)
+    try:
+        return from_dict(type(cfg), data, source="--set")
+    except ConfigError as e:
+        raise SystemExit(str(e)) from None
 
 
 def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: bool = False,
@@ -266,7 +263,7 @@ def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: b
         cfg.cross_links = cross_links
     if chain_gate is not None:        # the gate alone (it switches the fine link; the mount solve stays as set)
         cfg.chain_min_frames_per_keyframe = chain_gate
-    apply_overrides(cfg, overrides)
+    cfg = apply_overrides(cfg, overrides)
     # a bundle with the simulated gyro's pose.csv: the stitcher fuses its rotation (vision.gyro_fusion)
     gyro_kw = {"gyro_sigma_rad": RoverConfig().pose.sim_imu_noise_rad} if pose is not None and gyro_fusion else {}
     with Stitcher(cfg, cam, out, **gyro_kw) as st:

@@ -22,7 +22,7 @@ import numpy as np
 
 from vision.camera_model import CameraModel
 from vision.rectify import Rectifier
-from vision.register import fit_rigid
+from vision.register import apply_h, fit_rigid
 
 _EPS_RAD = 1e-3
 _EPS_M = 1e-3
@@ -61,8 +61,8 @@ class MountModel:
 
     def flows(self, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N, 2) px per rad of pitch and (N, 2) px per metre of height at BEV px ``px``."""
-        fp = (_apply(self.correction(_EPS_RAD, 0.0), px) - px) / _EPS_RAD
-        fh = (_apply(self.correction(0.0, _EPS_M), px) - px) / _EPS_M
+        fp = (apply_h(self.correction(_EPS_RAD, 0.0), px) - px) / _EPS_RAD
+        fh = (apply_h(self.correction(0.0, _EPS_M), px) - px) / _EPS_M
         return fp, fh
 
     def corrected(self, px: np.ndarray, pitch_rad: float, height_m: float) -> np.ndarray:
@@ -118,11 +118,6 @@ def fit_link(model: MountModel, src: np.ndarray, dst: np.ndarray, rigid0: np.nda
     return LinkFit(M, float(np.clip(x[3], -lim_p, lim_p)), float(np.clip(x[4], -lim_h, lim_h)), rms)
 
 
-def _apply(M: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    p = np.concatenate([xy, np.ones((len(xy), 1))], axis=1) @ M.T
-    return p[:, :2] / p[:, 2:3]
-
-
 def keystone_free_link(model: MountModel, src: np.ndarray, dst: np.ndarray, rigid0: np.ndarray,
                        prior: MountPrior = MountPrior()) -> tuple[np.ndarray, np.ndarray]:
     """Pairs of a link with its own keystone taken out, and their rigid motion.
@@ -133,6 +128,5 @@ def keystone_free_link(model: MountModel, src: np.ndarray, dst: np.ndarray, rigi
     its calibrated mount. Returns (corrected src, rigid 3x3 src -> dst).
     """
     lf = fit_link(model, src, dst, rigid0, 0.0, 0.0, prior, free=True)
-    fp, fh = model.flows(src)
-    corrected = src + lf.pitch_rad * fp + lf.height_m * fh
+    corrected = model.corrected(src, lf.pitch_rad, lf.height_m)
     return corrected, fit_rigid(corrected, dst)

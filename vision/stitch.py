@@ -171,7 +171,6 @@ class Stitcher:
         self._gyro_sign = 1.0 if math.atan2(R[1, 0], R[0, 0]) > 0 else -1.0
         self.gyro = None if gyro_sigma_rad is None else \
             GyroFusion(gyro_sigma_rad, self._gyro_sign, self.mount_prior.point_sigma_px)
-        self._gyro_now: float | None = None                # this frame's gyro heading (unwrapped), with a gyro
         self._traj: list[tuple[int, int, float, float]] = []   # index, t_ns, u, v (strip px)
         self._odo_first: float | None = None
         self._odo_last = 0.0
@@ -208,7 +207,7 @@ class Stitcher:
             note += f"gap of {index - self._last_index - 1} frame(s) before this one; "
         self._last_t_ns, self._last_index = t_ns, index
         if self.gyro is not None:
-            self._gyro_now = self.gyro.read(heading_rad)
+            self.gyro.read(heading_rad)
         if self._odo_first is None:
             self._odo_first = odo_distance_m
         self._odo_last = odo_distance_m
@@ -251,6 +250,7 @@ class Stitcher:
 
     def _place(self, index, t_ns, odo_m, heading_rad, feats, problem, note, gray=None) -> Placement:
         ref = self._ref
+        gyro_rad = None if self.gyro is None else self.gyro.now_rad      # this frame's gyro heading
         if ref is None:
             if feats is None:
                 return Placement(index, t_ns, None, reason=note + (problem or "no features") + "; waiting for a usable first frame",
@@ -258,7 +258,7 @@ class Stitcher:
             H = self.H0.copy()
             self._ref = self._last = self._good = _Ref(index, t_ns, odo_m, heading_rad, H, feats, fine=self._fine(gray, True),
                                                        gray=self._keep_gray(gray, True))
-            self._window.append(_Win(index, t_ns * 1e-9, H, gyro_rad=self._gyro_now,
+            self._window.append(_Win(index, t_ns * 1e-9, H, gyro_rad=gyro_rad,
                                      mount_free=self.cfg.mount_solve))
             return Placement(index, t_ns, H, inliers=len(feats.xy), rung="first")
         # the frames to register to, best first: the keyframe, the newest image-registered frame,
@@ -358,7 +358,7 @@ class Stitcher:
         H /= H[2, 2]
         paint = H @ self.mount.correction(pitch, height) if (pitch or height) else H
         win = _Win(index, t_ns * 1e-9, H, pitch_rad=pitch, height_m=height,
-                   gyro_rad=self._gyro_now, mount_free=solve)
+                   gyro_rad=gyro_rad, mount_free=solve)
         if src is not None:
             # the keyframe-to-keyframe link carries the chain's heading: all its pairs, at their
             # precision, so the adjustment refines the leaves without blurring the chain
