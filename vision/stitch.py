@@ -12,7 +12,7 @@ import csv
 import math
 import os
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -21,27 +21,23 @@ import numpy as np
 
 from core.config import StitchConfig
 from core.errors import VisionError
-from vision import georef
+from vision import georef, ladder
 from vision.blend import BlendParams, FrontierBlender
-from vision.bundle_adjust import Link, adjust_window, adjust_window_mounts
 from vision.camera_model import CameraModel
+from vision.chain_window import ChainWindow, WindowFrame
 from vision.enhance import EnhanceParams, enhance
 from vision.frame_quality import FrameQuality
 from vision.gyro_fusion import GyroFusion
+from vision.ladder import MIN_REGISTER_OVERLAP, RUNGS, WIDE_SEARCH
 from vision.mount import MountModel, MountPrior, fit_link, keystone_free_link
+from vision.placements import Placement, PlacementLog
 from vision.rectify import Rectifier
 from vision.register import Features, Registrar, RegisterParams, apply_h, track
-from vision.weak_texture import DenseParams, register_dense
 from vision.strip_store import STRIP_DIR, StripStore
 from vision.types import StripStretch
+from vision.weak_texture import DenseParams, register_dense
 
-PLACEMENT_COLUMNS = ["index", "t_ns"] + [f"h{r}{c}" for r in range(3) for c in range(3)] + \
-                    ["inliers", "fallback", "painted", "reason", "rung"]
-# the registration ladder (issue 12), in the order tried; "first" and "skipped" are the other values
-RUNGS = ("keyframe", "previous", "wide", "dense", "odometry")
 KEYFRAME_MIN_OVERLAP = 0.25     # share of the footprint length the next frame must share with the keyframe
-MIN_REGISTER_OVERLAP = 0.2      # below this a frame is not even tried against a reference
-WIDE_SEARCH = 3.0               # rung 3: search radius and allowed disagreement, times the normal ones
 # the keyframe-to-keyframe link carries the chain's heading: it is registered again on finer
 # keypoints (more of them, at a higher resolution) seeded by the first match; ~2x less rotation noise
 FINE_SCALE = 0.7
@@ -58,23 +54,7 @@ FINE_LINK_WEIGHT = 1.0 / 0.57   # its keypoints are located ~register_scale / FI
 WEAK_KEYFRAME_TRAVEL = 0.4
 # a gyro (the heading passed to add, with Stitcher(gyro_sigma_rad=...)): vision.gyro_fusion
 MOUNT_STEP_FRAMES = 15          # the motion per frame that gates the mount solve and fine link: median of this many
-MOUNT_HOLD = 100.0              # prior weight, times the vibration prior's, of a mount that is not solved
 DebugHook = Callable[[str, int, np.ndarray], None]     # (stage, frame index, image)
-
-
-@dataclass
-class Placement:
-    index: int
-    t_ns: int
-    H: np.ndarray | None         # frame BEV px -> strip px (mount pitch and height corrected); None when skipped
-    inliers: int = 0
-    fallback: bool = False
-    painted: bool = False
-    reason: str = ""
-    rung: str = ""               # which rung of the registration ladder placed it (RUNGS)
-    pose: np.ndarray | None = None   # rigid placement of the corrected BEV (the camera track); None = H
-    pitch_rad: float = 0.0       # the frame's mount pitch and height off the calibration (vision.mount)
-    height_m: float = 0.0
 
 
 @dataclass
@@ -91,18 +71,6 @@ class _Ref:
     gray: np.ndarray | None = None  # its BEV, keyframes only, while keyframe links are tracked
     pitch_rad: float = 0.0       # mount estimate (vision.mount)
     height_m: float = 0.0
-
-
-@dataclass
-class _Win:
-    index: int
-    t_s: float
-    H: np.ndarray
-    links: list = field(default_factory=list)    # (older index, src, dst, flows at src, flows at dst, weight)
-    pitch_rad: float = 0.0                       # mount estimate (vision.mount), refined by the adjustment
-    height_m: float = 0.0
-    gyro_rad: float | None = None                # the gyro's heading (unwrapped, in strip rotation sense)
-    mount_free: bool = False                     # its mount is solved (else held at the calibration)
 
 
 class Stitcher:
@@ -164,13 +132,14 @@ class Stitcher:
         self._odo_k = 1.0                                    # strip px per odometry px, learnt
         self.quality = FrameQuality()
         self._resid = deque(maxlen=30)
-        self._window: deque[_Win] = deque(maxlen=cfg.ba_window)
         # the strip's rotation sense against the heading's (the BEV's v axis points to the right)
         R = self.rect.ground_to_bev @ np.array([[math.cos(1e-3), -math.sin(1e-3), 0], [math.sin(1e-3), math.cos(1e-3), 0],
                                                 [0, 0, 1.0]]) @ self.rect.bev_to_ground
         self._gyro_sign = 1.0 if math.atan2(R[1, 0], R[0, 0]) > 0 else -1.0
         self.gyro = None if gyro_sigma_rad is None else \
             GyroFusion(gyro_sigma_rad, self._gyro_sign, self.mount_prior.point_sigma_px)
+        self.chain = ChainWindow(cfg, self.mount, self.mount_prior, self.gyro, self.centre_px)
+        self._window = self.chain.frames                     # the adjustment window's frames (vision.chain_window)
         self._traj: list[tuple[int, int, float, float]] = []   # index, t_ns, u, v (strip px)
         self._odo_first: float | None = None
         self._odo_last = 0.0
@@ -180,11 +149,7 @@ class Stitcher:
         self._n = 0
         self.counts = {"frames": 0, "placed": 0, "painted": 0, "fallback": 0, "skipped": 0, "seams": 0}
         self.scale = georef.ScaleEstimate(1.0, 0.0, 0.0, 0.0)
-        self._pl_path = self.store.root / "placements.csv"
-        self._pl_fh = self._pl_path.open("w", newline="")
-        self._pl_csv = csv.writer(self._pl_fh)
-        self._pl_csv.writerow(PLACEMENT_COLUMNS)
-        self._pl_fh.flush()
+        self._placements = PlacementLog(self.store.root / "placements.csv")
         self._closed = False
 
     # ---- the table of contents ----------------------------------------------
@@ -258,44 +223,16 @@ class Stitcher:
             H = self.H0.copy()
             self._ref = self._last = self._good = _Ref(index, t_ns, odo_m, heading_rad, H, feats, fine=self._fine(gray, True),
                                                        gray=self._keep_gray(gray, True))
-            self._window.append(_Win(index, t_ns * 1e-9, H, gyro_rad=gyro_rad,
+            self.chain.append(WindowFrame(index, t_ns * 1e-9, H, gyro_rad=gyro_rad,
                                      mount_free=self.cfg.mount_solve))
             return Placement(index, t_ns, H, inliers=len(feats.xy), rung="first")
-        # the frames to register to, best first: the keyframe, the newest image-registered frame,
-        # and only when neither is in view (a gap longer than the footprint) the newest frame at all
-        cands: list[tuple[str, _Ref]] = []
-        for name, r in (("keyframe", ref), ("previous", self._good)):
-            if r is not None and all(r is not c for _, c in cands) and self._overlap(r, odo_m) >= MIN_REGISTER_OVERLAP:
-                cands.append((name, r))
-        if not cands:
-            cands.append(("previous", self._last))
-        near = min((r for _, r in cands), key=lambda r: abs(odo_m - r.odo_m))
-        tried: list[str] = []
-        placed = None                     # (rung, ref, rigid, inliers, src, dst)
-        if feats is not None:
-            for name, r in cands:         # rungs 1-2: keyframe, previous frame
-                reg = self.registrar.register(feats, r.features, self._predicted(r, odo_m, heading_rad), self.centre_px)
-                self.last_registration = (r.index, reg)     # for benchmarks and debugging
-                if reg.ok:
-                    placed = (name, r, reg.rigid, reg.inliers, reg.src, reg.dst)
-                    break
-                tried.append(f"{name} {r.index}: {reg.reason}")
-            if placed is None:            # rung 3: wider odometry-guided search on the lighting-normalised views
-                reg = self.registrar.register(self.registrar.normalised(feats), self.registrar.normalised(near.features),
-                                              self._predicted(near, odo_m, heading_rad), self.centre_px, widen=WIDE_SEARCH)
-                if reg.ok:
-                    self.last_registration = (near.index, reg)
-                    placed = ("wide", near, reg.rigid, reg.inliers, reg.src, reg.dst)
-                else:
-                    tried.append(f"wide {near.index}: {reg.reason}")
-            dn, do = (self.registrar.dense_view(feats), self.registrar.dense_view(near.features)) if placed is None else (None, None)
-            if dn is not None and do is not None:          # rung 4: the dense matcher
-                d = register_dense(dn, do, self._predicted(near, odo_m, heading_rad), self.centre_px, self._dense_params)
-                if d.ok:
-                    placed = ("dense", near, d.rigid, len(d.src), d.src, d.dst)
-                else:
-                    tried.append(f"dense {near.index}: {d.reason}")
-        why = "; ".join(tried)
+        cands, near = ladder.candidates(ref, self._good, self._last, odo_m, lambda r: self._overlap(r, odo_m))
+        climb = ladder.climb(self.registrar, feats, cands, near, lambda r: self._predicted(r, odo_m, heading_rad),
+                             self.centre_px, self._dense_params)                 # rungs 1-4
+        if climb.last is not None:
+            self.last_registration = climb.last     # for benchmarks and debugging
+        why = climb.why
+        placed = climb.placed
         # keyframes by overlap: the keyframe moves on at the preferred baseline (keyframe_m: fewer
         # links, less drift) or earlier when the next frame (at the measured motion) would share
         # too little of the footprint with it; a fallback frame becomes one only when no
@@ -304,7 +241,7 @@ class Stitcher:
         fine = None
         pitch = height = 0.0
         if placed is not None:
-            rung, r, T, inliers, src, dst = placed
+            rung, r, T, inliers, src, dst = placed.name, placed.ref, placed.rigid, placed.inliers, placed.src, placed.dst
             fallback, reason = False, note + (f"{rung} after {why}" if why else "")
             if rung in ("keyframe", "previous"):
                 d_odo = (odo_m - r.odo_m) * 1000.0 / self.cfg.mm_per_px
@@ -357,14 +294,14 @@ class Stitcher:
         H = r.H @ T
         H /= H[2, 2]
         paint = H @ self.mount.correction(pitch, height) if (pitch or height) else H
-        win = _Win(index, t_ns * 1e-9, H, pitch_rad=pitch, height_m=height,
+        win = WindowFrame(index, t_ns * 1e-9, H, pitch_rad=pitch, height_m=height,
                    gyro_rad=gyro_rad, mount_free=solve)
         if src is not None:
             # the keyframe-to-keyframe link carries the chain's heading: all its pairs, at their
             # precision, so the adjustment refines the leaves without blurring the chain
             points = TRACK_LINK_POINTS if refined else FINE_LINK_POINTS if fine_link else LINK_POINTS
-            win.links.append(self._link(r.index, src, dst, points, FINE_LINK_WEIGHT if fine_link else 1.0))
-        self._window.append(win)
+            win.links.append(self.chain.link(r.index, src, dst, points, FINE_LINK_WEIGHT if fine_link else 1.0))
+        self.chain.append(win)
         if feats is None:
             return Placement(index, t_ns, H, fallback=True, reason=reason, rung=rung)
         new = _Ref(index, t_ns, odo_m, heading_rad, H, feats, by_image=placed is not None,
@@ -389,7 +326,7 @@ class Stitcher:
         return Placement(index, t_ns, paint, inliers=inliers, fallback=fallback, reason=reason, rung=rung,
                          pose=H, pitch_rad=pitch, height_m=height)
 
-    def _cross_link(self, new: _Ref, win: _Win, old_kf: _Ref) -> None:
+    def _cross_link(self, new: _Ref, win: WindowFrame, old_kf: _Ref) -> None:
         """Link a new keyframe also to the frames between it and the old keyframe.
 
         The keyframe-to-keyframe link shares only a quarter of the footprint, so its rotation is the
@@ -397,7 +334,7 @@ class Stitcher:
         second, independent measure of the rotation between them (the adjustment weighs all three).
         The frames that overlap both keyframes most are used, ``cross_links`` of them."""
         # only frames the adjustment window still holds: a link out of it would cut the window short
-        inside = {w.index for w in list(self._window)[1:]}
+        inside = self.chain.inside()
         scored = sorted((f for f in self._between if f.index in inside),
                         key=lambda f: -min(self._overlap(old_kf, f.odo_m), self._overlap(f, new.odo_m)))
         for f in scored[:self.cfg.cross_links]:
@@ -406,14 +343,7 @@ class Stitcher:
             reg = self.registrar.register(new.features, f.features, np.linalg.inv(f.H) @ new.H, self.centre_px)
             if not reg.ok:
                 continue
-            win.links.append(self._link(f.index, reg.src, reg.dst, LINK_POINTS, 1.0))
-
-    def _link(self, older_index: int, src: np.ndarray, dst: np.ndarray, points: int, weight: float) -> tuple:
-        """A link of the adjustment window: up to ``points`` of the inlier pairs, spread evenly, with
-        their mount flows (_Win.links)."""
-        sel = np.linspace(0, len(src) - 1, min(len(src), points)).astype(int)
-        a, b = src[sel], dst[sel]
-        return older_index, a, b, np.stack(self.mount.flows(a), -1), np.stack(self.mount.flows(b), -1), weight
+            win.links.append(self.chain.link(f.index, reg.src, reg.dst, LINK_POINTS, 1.0))
 
     def _frames_per_keyframe_ok(self, step_m: float) -> bool:
         """Whether the measured motion leaves at least chain_min_frames_per_keyframe frames per
@@ -465,42 +395,9 @@ class Stitcher:
         self._emit_stretches(int(math.floor(near)) - 2, pl.t_ns)
 
     def _adjust(self) -> None:
-        win = list(self._window)
-        # start the window at a frame whose later links all stay inside it: a frame tied only to a
-        # keyframe outside would be held by the smoothness term alone (a near-free gauge)
-        while True:
-            pos = {w.index: k for k, w in enumerate(win)}
-            outside = [k for k, w in enumerate(win) if k > 0 and any(lk[0] not in pos for lk in w.links)]
-            if not outside:
-                break
-            win = win[max(outside):]
-        if len(win) < 3:
+        win = self.chain.adjust()
+        if not win:
             return
-        links = [Link(k, pos[j], src, dst, fs, fd, wt) for k, w in enumerate(win) for (j, src, dst, fs, fd, wt) in w.links
-                 if j in pos]
-        if not links:
-            return
-        mp = self.mount_prior
-        times = np.array([w.t_s for w in win])
-        priors = self.gyro.priors(win, links) if self.gyro is not None else None
-        if any(w.mount_free for w in win):
-            # frames whose mount is not solved are held at the calibration by a stiff prior
-            free = np.array([[1.0, 1.0] if w.mount_free else [MOUNT_HOLD, MOUNT_HOLD] for w in win])
-            poses, mounts = adjust_window_mounts(
-                [w.H for w in win], np.array([[w.pitch_rad, w.height_m] for w in win]), times, links,
-                self.cfg.ba_smoothness, free * [mp.point_sigma_px / mp.pitch_sigma_rad, mp.point_sigma_px / mp.height_sigma_m],
-                pivot_px=self.centre_px, rot_priors=priors)
-        else:
-            poses = adjust_window([w.H for w in win], times, links, self.cfg.ba_smoothness, pivot_px=self.centre_px,
-                                  rot_priors=priors)
-            mounts = np.zeros((len(win), 2))
-        moved = max(float(np.abs(P[:2, 2] - w.H[:2, 2]).max()) for P, w in zip(poses, win))
-        if self.gyro is not None:       # before the window's poses change, either way
-            self.gyro.record(win[0].t_s, win[0].gyro_rad, win[0].H)
-        if not np.isfinite(moved) or moved > 10.0 or not np.isfinite(mounts).all():
-            return          # a correction this large is not a refinement: keep the registrations
-        for w, P, m in zip(win, poses, mounts):
-            w.H, w.pitch_rad, w.height_m = P, float(m[0]), float(m[1])
         adjusted = {w.index: w for w in win}
         for r in (self._ref, self._last, self._good):
             if r is not None and r.index in adjusted:
@@ -533,10 +430,8 @@ class Stitcher:
         if pl.H is None:
             self.counts["skipped"] += 1
             pl.rung = "skipped"
-            hs = [""] * 9
         else:
             self.counts["placed"] += 1
-            hs = [f"{v:.9g}" for v in pl.H.ravel()]
             u, v = apply_h(pl.H if pl.pose is None else pl.pose, self.rect.origin_bev[None, :2])[0]
             self._traj.append((pl.index, pl.t_ns, float(u), float(v)))
         self.rungs[pl.rung] = self.rungs.get(pl.rung, 0) + 1
@@ -546,8 +441,7 @@ class Stitcher:
             self.counts["seams"] += 1
             if self.on_seam is not None:
                 self.on_seam(pl)
-        self._pl_csv.writerow([pl.index, pl.t_ns, *hs, pl.inliers, int(pl.fallback), int(pl.painted), pl.reason, pl.rung])
-        self._pl_fh.flush()
+        self._placements.write(pl)
         return pl
 
     # ---- georef + persistence ---------------------------------------------------------
@@ -597,7 +491,7 @@ class Stitcher:
                 self._emit_stretches(self.store.extent[2], self._last_t_ns or 0, final=True)
         finally:
             self.store.close()
-            self._pl_fh.close()
+            self._placements.close()
 
     def __enter__(self) -> "Stitcher":
         return self
