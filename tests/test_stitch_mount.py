@@ -93,6 +93,35 @@ def test_window_adjustment_solves_every_frames_mount(model):
     assert max(err0) > 2.0
 
 
+def test_the_windows_mean_mount_is_held_at_the_calibration(model):
+    """The frames' own priors let each frame's vibration through and hardly hold their common
+    offset (on simulated roads the solve settled 0.9 mrad / 0.9 mm off and the chain came out 0.2 %
+    short). Links that agree on a common pitch offset (which a pair shows only faintly): free, the
+    solve follows them part way; with the mean held, the window's mean stays at the calibration and
+    each frame's own vibration is still seen."""
+    rng = np.random.default_rng(6)
+    n = 8
+    vib = np.stack([rng.normal(0, math.radians(0.2), n), rng.normal(0, 0.0015, n)], 1)
+    vib -= vib.mean(axis=0)
+    mounts = vib + [6e-3, 0.0]
+    true = [pose_to_matrix(np.array([1e-4 * k, 50.0 * k, 0.1 * k])) for k in range(n)]
+    links = []
+    for i in range(1, n):
+        for j in {max(0, i - 1), 3 * ((i - 1) // 3)}:
+            rel = np.linalg.inv(true[j]) @ true[i]
+            src, dst = _pair(model, rng, mounts[i], mounts[j], rel, n=300, noise_px=0.05)
+            links.append(Link(i, j, src, dst, np.stack(model.flows(src), -1), np.stack(model.flows(dst), -1)))
+    mp = MountPrior()
+    w = (mp.point_sigma_px / mp.pitch_sigma_rad, mp.point_sigma_px / mp.height_sigma_m)
+    t = np.arange(n) * 0.1
+    _, free = adjust_window_mounts(true, np.zeros((n, 2)), t, links, 0.05, w, iterations=6)
+    held_w = tuple(10.0 * np.sqrt(n) * np.array(w))
+    _, held = adjust_window_mounts(true, np.zeros((n, 2)), t, links, 0.05, w, iterations=6, mean_weights=held_w)
+    assert free.mean(axis=0)[0] > 2e-3                                  # followed part way
+    assert np.abs(held.mean(axis=0)).max() < 0.3e-3                     # held at the calibration
+    assert np.corrcoef(held[:, 0], vib[:, 0])[0, 1] > 0.9                # each frame's vibration still seen
+
+
 # ---- on a simulated drive -------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def vibrating(tmp_path_factory):

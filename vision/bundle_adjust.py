@@ -8,7 +8,10 @@ arm), which damps single bad registrations without ever dominating good ones.
 
 :func:`adjust_window_mounts` also solves each frame's mount pitch and height (vision.mount):
 a link's points move by the flows of both frames, and a zero-mean prior on every frame keeps
-them from walking along the chain (only differences between frames are well seen).
+them from walking along the chain (only differences between frames are well seen). That prior is
+weak (it must let each frame's vibration through), so the frames' common offset was hardly held:
+on simulated roads the solve settled 0.9 mrad and 0.9 mm off, which shortened the chain by 0.2 %
+(bench/RESULTS.md, Stitching, session 11). A stiff prior on the window's mean holds it.
 
 ``rot_priors`` (both functions): rows (i, j, dtheta, weight) that pull the rotation of frame i
 relative to frame j towards ``dtheta`` (a gyro's rotation between the two frames), residual
@@ -52,20 +55,21 @@ def adjust_window(poses: list[np.ndarray], times_s: np.ndarray, links: list[Link
 
 def adjust_window_mounts(poses: list[np.ndarray], mounts: np.ndarray, times_s: np.ndarray, links: list[Link],
                          smoothness: float, mount_weights: tuple[float, float], lever_px: float = 300.0,
-                         iterations: int = 3, pivot_px: tuple[float, float] = (0.0, 0.0), rot_priors=None
-                         ) -> tuple[list[np.ndarray], np.ndarray]:
+                         iterations: int = 3, pivot_px: tuple[float, float] = (0.0, 0.0), rot_priors=None,
+                         mean_weights: tuple[float, float] | None = None) -> tuple[list[np.ndarray], np.ndarray]:
     """Refined poses and (n, 2) mounts (pitch rad, height m); links carry their flows.
 
     ``mount_weights``: prior rows' weights (keypoint px noise / mount sigma) of pitch and height,
     one pair for every frame or an (n, 2) array (a frame whose mount is not solved: a weight that
-    holds it at the calibration).
+    holds it at the calibration). ``mean_weights``: weights (keypoint px noise / sigma) of a prior
+    row each that holds the window's mean pitch and mean height at the calibration (None: none).
     """
     return _solve(poses, times_s, links, smoothness, lever_px, iterations, np.array(mounts, dtype=np.float64),
-                  mount_weights, pivot_px, rot_priors)
+                  mount_weights, pivot_px, rot_priors, mean_weights)
 
 
 def _solve(poses, times_s, links, smoothness, lever_px, iterations, mounts, mount_weights, pivot_px=(0.0, 0.0),
-           rot_priors=None):
+           rot_priors=None, mean_weights=None):
     n = len(poses)
     if n < 2 or not links:
         return poses, mounts
@@ -137,6 +141,12 @@ def _solve(poses, times_s, links, smoothness, lever_px, iterations, mounts, moun
                 J[2 * m + 1, d * m + 4] = mw[m, 1]
             rows_J.append(J)
             rows_r.append((x[:, 3:] * mw).ravel())
+            if mean_weights is not None:          # the window's mean mount at the calibration
+                J = np.zeros((2, d * n))
+                J[0, 3::d] = mean_weights[0] / n
+                J[1, 4::d] = mean_weights[1] / n
+                rows_J.append(J)
+                rows_r.append(J @ x.ravel())
         J = np.concatenate(rows_J)
         free = np.ones(d * n, bool)
         free[:3] = False                          # pose 0 fixed (its mount stays free)

@@ -78,10 +78,13 @@ class ChainWindow:
         if any(w.mount_free for w in win):
             # frames whose mount is not solved are held at the calibration by a stiff prior
             free = np.array([[1.0, 1.0] if w.mount_free else [MOUNT_HOLD, MOUNT_HOLD] for w in win])
+            base = np.array([mp.point_sigma_px / mp.pitch_sigma_rad, mp.point_sigma_px / mp.height_sigma_m])
+            # the frames' own priors hold their mean with base * sqrt(n); the common offset needs more
+            hold = self.cfg.mount_mean_hold
+            mean_w = tuple(hold * np.sqrt(len(win)) * base) if hold > 0 else None
             poses, mounts = adjust_window_mounts(
                 [w.H for w in win], np.array([[w.pitch_rad, w.height_m] for w in win]), times, links,
-                self.cfg.ba_smoothness, free * [mp.point_sigma_px / mp.pitch_sigma_rad, mp.point_sigma_px / mp.height_sigma_m],
-                pivot_px=self.pivot_px, rot_priors=priors)
+                self.cfg.ba_smoothness, free * base, pivot_px=self.pivot_px, rot_priors=priors, mean_weights=mean_w)
         else:
             poses = adjust_window([w.H for w in win], times, links, self.cfg.ba_smoothness, pivot_px=self.pivot_px,
                                   rot_priors=priors)
