@@ -88,12 +88,12 @@ vision:
     cache_tiles: 8  # strip tiles held in memory (range [2, 256])
     stretch_px: 1024  # finished strip handed to the detector in stretches of this many columns (range [64, 100000])
     flush_every: 50  # write tiles, strip.json and trajectory.csv every N frames (range [1, 100000])
-    mount_solve: false  # solve each frame's mount pitch and height (vision/mount.py): no camera-position jumps from vibration, but a larger chain scale error on some simulated rows (bench/RESULTS.md)
+    mount_solve: true  # solve each frame's mount pitch and height (vision/mount.py) while the gate chain_min_frames_per_keyframe holds: single-frame jumps of the camera track from vibration 7.4 -> 3.0 mm (median of 16 simulated roads; the default since session 11, bench/RESULTS.md, Stitching)
     mount_mean_hold: 10.0  # with mount_solve: the window's mean pitch and height are held at the calibration this many times as stiffly as its frames' own priors hold it (left free, the common offset drifted 0.9 mrad / 0.9 mm and the chain came out 0.2 % short: bench/RESULTS.md, Stitching, session 11); 0 = off (range [0.0, 10000.0])
     cross_links: 0  # a new keyframe is also registered to this many of the frames between it and the old keyframe (a second measure of the rotation between keyframes, the chain's weakest link); 0 = off (range [0, 10])
     chain_min_frames_per_keyframe: 3.0  # mount_solve and fine_keyframe_link apply only while the measured motion leaves at least this many frames per keyframe (below 3 the fine link cost more than it gained; the mount solve needs about 5: bench/RESULTS.md, Stitching, session 9); 0 = always (range [0.0, 100.0])
     fine_keyframe_link: true  # register each new keyframe to the old one again on finer keypoints: half the rotation noise per link (0.13 against 0.28 mrad), the chain's lateral drift with it (bench/RESULTS.md, Stitching, session 9); one more SIFT pass per keyframe
-    keyframe_link_track_px: 0  # the keyframe link tracked: corners of the new keyframe followed into the old one by patch alignment (Lucas-Kanade, this window in px), seeded by the fine link, with the link's own keystone fitted; 0 = off (range [0, 99])
+    keyframe_link_track_px: 25  # the keyframe link tracked: corners of the new keyframe followed into the old one by patch alignment (Lucas-Kanade, this window in px), seeded by the fine link, with the link's own keystone fitted (or with mount_solve, the frame's mount): half the fine link's rotation noise (0.06 against 0.14 mrad); 0 = off (range [0, 99])
   detect:
     enabled: true  # run the crack detector during the run
     model: package:crack-yolov8n-seg.onnx  # YOLOv8-seg ONNX model: a path, or package:NAME for one shipped with the software (crack-yolov8n-seg.onnx float, crack-yolov8n-seg.int8.onnx for the Pi)

@@ -160,12 +160,12 @@ class StitchConfig:
     cache_tiles: int = opt(8, min=2, max=256, help="strip tiles held in memory")
     stretch_px: int = opt(1024, min=64, max=100000, help="finished strip handed to the detector in stretches of this many columns")
     flush_every: int = opt(50, min=1, max=100000, help="write tiles, strip.json and trajectory.csv every N frames")
-    mount_solve: bool = opt(False, help="solve each frame's mount pitch and height (vision/mount.py): no camera-position jumps from vibration, but a larger chain scale error on some simulated rows (bench/RESULTS.md)")
+    mount_solve: bool = opt(True, help="solve each frame's mount pitch and height (vision/mount.py) while the gate chain_min_frames_per_keyframe holds: single-frame jumps of the camera track from vibration 7.4 -> 3.0 mm (median of 16 simulated roads; the default since session 11, bench/RESULTS.md, Stitching)")
     mount_mean_hold: float = opt(10.0, min=0.0, max=10000.0, help="with mount_solve: the window's mean pitch and height are held at the calibration this many times as stiffly as its frames' own priors hold it (left free, the common offset drifted 0.9 mrad / 0.9 mm and the chain came out 0.2 % short: bench/RESULTS.md, Stitching, session 11); 0 = off")
     cross_links: int = opt(0, min=0, max=10, help="a new keyframe is also registered to this many of the frames between it and the old keyframe (a second measure of the rotation between keyframes, the chain's weakest link); 0 = off")
     chain_min_frames_per_keyframe: float = opt(3.0, min=0.0, max=100.0, help="mount_solve and fine_keyframe_link apply only while the measured motion leaves at least this many frames per keyframe (below 3 the fine link cost more than it gained; the mount solve needs about 5: bench/RESULTS.md, Stitching, session 9); 0 = always")
     fine_keyframe_link: bool = opt(True, help="register each new keyframe to the old one again on finer keypoints: half the rotation noise per link (0.13 against 0.28 mrad), the chain's lateral drift with it (bench/RESULTS.md, Stitching, session 9); one more SIFT pass per keyframe")
-    keyframe_link_track_px: int = opt(0, min=0, max=99, help="the keyframe link tracked: corners of the new keyframe followed into the old one by patch alignment (Lucas-Kanade, this window in px), seeded by the fine link, with the link's own keystone fitted; 0 = off")
+    keyframe_link_track_px: int = opt(25, min=0, max=99, help="the keyframe link tracked: corners of the new keyframe followed into the old one by patch alignment (Lucas-Kanade, this window in px), seeded by the fine link, with the link's own keystone fitted (or with mount_solve, the frame's mount): half the fine link's rotation noise (0.06 against 0.14 mrad); 0 = off")
 
 
 @dataclass
