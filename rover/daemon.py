@@ -110,6 +110,12 @@ class Daemon:
         log.info("%s", message)
         self.hw.operator.notify(message)
 
+    def _tell_detail(self, message: str) -> None:
+        """One of many messages of a run (each crack the detector finds): to the operator's console,
+        but logged at DEBUG, so the terminal keeps its progress line and closing summary (issue 13)."""
+        log.debug("%s", message)
+        self.hw.operator.notify(message)
+
     # ---- lifetime ----------------------------------------------------------------
     def run(self) -> int:
         """Start the devices, serve until shutdown; returns 0, or raises the fault."""
@@ -228,7 +234,7 @@ class Daemon:
 
     def _start_vision(self, writer: BundleWriter, model) -> VisionWorker | None:
         try:
-            consumer = make_onboard_vision(self.cfg, writer.path, model, writer.log_event, self._tell)
+            consumer = make_onboard_vision(self.cfg, writer.path, model, writer.log_event, self._tell_detail)
         except ModelError as e:
             # the detector model is unusable: record without vision, and say so everywhere
             writer.log_event("note", message=f"on-board vision off for this run: {e}")

@@ -1,4 +1,5 @@
 """The capture -> vision hand-off: bounded, never blocking, drops counted; vision errors fault the daemon."""
+import logging
 import os
 import threading
 import time
@@ -90,6 +91,41 @@ def test_daemon_faults_when_vision_fails_mid_run(tmp_path, monkeypatch):
     rd = BundleReader(bundle)
     assert [e["error"] for e in rd.events() if e["event"] == "fault"] == ["VisionError"]
     assert [c.command for c in dt.hw.sim.motor_server.history].count("STOP") >= 1
+
+
+class CrackReportingConsumer:
+    """Vision that reports one crack on its first frame, as the on-board detector does."""
+
+    def __init__(self, notify):
+        self.notify, self.sent = notify, False
+
+    def process(self, frame, odometry, pose):
+        if not self.sent:
+            self.sent = True
+            self.notify("crack 1 at chainage 0.10 m, lateral +0.02 m, ~0.05 m long (conf 0.90)")
+
+    def close(self):
+        pass
+
+
+def test_each_crack_reaches_the_operator_but_logs_at_debug(tmp_path, monkeypatch, caplog):
+    """The per-crack messages go to the operator's console; in the log they are DEBUG, so a terminal
+    at INFO shows the progress line and the summary, not one line per crack (issue 13)."""
+    monkeypatch.setattr(daemon_mod, "make_onboard_vision",
+                        lambda cfg, bundle, model, log_event, notify: CrackReportingConsumer(notify))
+    told = []
+    cfg = fast_config(tmp_path, run={"distance_m": 0.3, "speed_mps": 0.5})
+    with caplog.at_level(logging.DEBUG, logger="rover.daemon"):
+        with DaemonThread(cfg, exit_after_runs=1) as dt:
+            real = dt.hw.operator.notify
+            monkeypatch.setattr(dt.hw.operator, "notify", lambda m: (told.append(m), real(m)))
+            dt.hw.sim.button.tap(0.1)
+            dt.join(60)
+    assert dt.error is None, dt.error
+    crack = [r for r in caplog.records if "at chainage" in r.getMessage()]
+    assert len(crack) == 1 and crack[0].levelno == logging.DEBUG
+    assert any(r.levelno == logging.INFO and "run started" in r.getMessage() for r in caplog.records)
+    assert [m for m in told if "at chainage" in m] == [crack[0].getMessage()]
 
 
 def test_run_with_real_onboard_stitching(tmp_path):
