@@ -48,7 +48,7 @@ def _drive(tmp_path, gyro_sigma_rad, n=56):
                              motion_blur=False)
             pl = st.add(k, int(1e9 * (10.0 + t[k])), img, float(x[k] - x[0]), float(gyro[k]))
             assert pl.rung in ("first", "keyframe", "previous", "dense"), pl.reason
-            for w in st._window:            # the adjusted poses (placements.csv has them as placed)
+            for w in st.chain.frames:            # the adjusted poses (placements.csv has them as placed)
                 final[w.index] = math.atan2(w.H[1, 0], w.H[0, 0])
     ang = np.array([final[k] for k in range(n)])
     # BEV y grows to the right: a heading increase is a negative rotation of the BEV in the strip

@@ -219,7 +219,7 @@ def test_a_new_keyframe_is_also_linked_to_the_frames_between(vibrating, tmp_path
     for k, st, pl, before, new_kf in _drive(vibrating, tmp_path, cross_links=2):
         if new_kf:
             keyframes += 1
-            links = st._window[-1].links
+            links = st.chain.frames[-1].links
             older = {j for j, *_ in links}
             assert before in older                       # the keyframe-to-keyframe link stays
             crossed += int(len(older) == 3 and all(before < j < pl.index for j in older - {before}))
@@ -272,7 +272,7 @@ def test_keyframe_links_are_tracked_and_keep_the_track(vibrating, tmp_path, monk
             fine += 1
             assert st._ref.gray is not None and st._ref.gray.shape == (st.rect.height, st.rect.width)
         if len(calls) > seen:                         # this frame's link was tracked: the adjustment has its pairs
-            assert len(st._window[-1].links[0][1]) == min(calls[-1], stitch_mod.TRACK_LINK_POINTS)
+            assert len(st.chain.frames[-1].links[0][1]) == min(calls[-1], stitch_mod.TRACK_LINK_POINTS)
             seen = len(calls)
     assert fine >= 5 and len(calls) >= fine - 1
     assert min(calls) >= 300                          # textured road: many more pairs than keypoint inliers

@@ -139,7 +139,6 @@ class Stitcher:
         self.gyro = None if gyro_sigma_rad is None else \
             GyroFusion(gyro_sigma_rad, self._gyro_sign, self.mount_prior.point_sigma_px)
         self.chain = ChainWindow(cfg, self.mount, self.mount_prior, self.gyro, self.centre_px)
-        self._window = self.chain.frames                     # the adjustment window's frames (vision.chain_window)
         self._traj: list[tuple[int, int, float, float]] = []   # index, t_ns, u, v (strip px)
         self._odo_first: float | None = None
         self._odo_last = 0.0
@@ -223,8 +222,7 @@ class Stitcher:
             H = self.H0.copy()
             self._ref = self._last = self._good = _Ref(index, t_ns, odo_m, heading_rad, H, feats, fine=self._fine(gray, True),
                                                        gray=self._keep_gray(gray, True))
-            self.chain.append(WindowFrame(index, t_ns * 1e-9, H, gyro_rad=gyro_rad,
-                                     mount_free=self.cfg.mount_solve))
+            self.chain.append(WindowFrame(index, t_ns * 1e-9, H, gyro_rad=gyro_rad, mount_free=self.cfg.mount_solve))
             return Placement(index, t_ns, H, inliers=len(feats.xy), rung="first")
         cands, near = ladder.candidates(ref, self._good, self._last, odo_m, lambda r: self._overlap(r, odo_m))
         climb = ladder.climb(self.registrar, feats, cands, near, lambda r: self._predicted(r, odo_m, heading_rad),
@@ -295,7 +293,7 @@ class Stitcher:
         H /= H[2, 2]
         paint = H @ self.mount.correction(pitch, height) if (pitch or height) else H
         win = WindowFrame(index, t_ns * 1e-9, H, pitch_rad=pitch, height_m=height,
-                   gyro_rad=gyro_rad, mount_free=solve)
+                          gyro_rad=gyro_rad, mount_free=solve)
         if src is not None:
             # the keyframe-to-keyframe link carries the chain's heading: all its pairs, at their
             # precision, so the adjustment refines the leaves without blurring the chain
