@@ -33,6 +33,7 @@ motor:
   retries: 3  # retransmissions before the link counts as lost (range [0, 20])
   heartbeat_hz: 10.0  # heartbeat / odometry polling rate (range [1.0, 100.0])
   reconnect_s: 10.0  # a lost link is retried with back-off this long (motors stopped by the controller failsafe meanwhile) before the run faults; 0 = fault at once (range [0.0, 600.0])
+  main_loop_stale_s: 5.0  # heartbeats are withheld (so the controller failsafe stops the motors) once the main loop is silent this long; raised to 2 x camera.stall_timeout_s + 1 where that is longer (range [0.5, 120.0])
 
 operator:
   button:

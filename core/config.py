@@ -91,6 +91,7 @@ class MotorConfig:
     retries: int = opt(3, min=0, max=20, help="retransmissions before the link counts as lost")
     heartbeat_hz: float = opt(10.0, min=1.0, max=100.0, help="heartbeat / odometry polling rate")
     reconnect_s: float = opt(10.0, min=0.0, max=600.0, help="a lost link is retried with back-off this long (motors stopped by the controller failsafe meanwhile) before the run faults; 0 = fault at once")
+    main_loop_stale_s: float = opt(5.0, min=0.5, max=120.0, help="heartbeats are withheld (so the controller failsafe stops the motors) once the main loop is silent this long; raised to 2 x camera.stall_timeout_s + 1 where that is longer")
 
 
 @dataclass

@@ -138,7 +138,7 @@ class Daemon:
         self.hw = self._open_devices(self.cfg, stack)
         self.motor_loop = stack.enter_context(MotorLoop(
             self.hw.motor, self.cfg.motor.heartbeat_hz, on_odometry=self._on_odometry,
-            main_loop_stale_s=max(5.0, 2 * self.cfg.camera.stall_timeout_s + 1.0),
+            main_loop_stale_s=max(self.cfg.motor.main_loop_stale_s, 2 * self.cfg.camera.stall_timeout_s + 1.0),
             reconnect_s=self.cfg.motor.reconnect_s))
         self.notifier.ready(self.status_text())
         self.ready.set()

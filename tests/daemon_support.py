@@ -15,8 +15,10 @@ def fast_config(tmp_path: Path, **sections):
     """Sim everything, vision off, small frames, a quick vehicle: runs take seconds."""
     base = {
         "camera": {"width": 160, "height": 120, "fps": 10.0, "stall_timeout_s": 2.0},
-        "motor": {"failsafe_timeout_s": 0.3, "reconnect_s": 1.0},
-        "operator": {"button": {"backend": "mock", "hold_s": 0.6}, "console": {"backend": "sim"}},
+        # failsafe and main-loop watch far above the stalls of a starved CI machine (seen: 5 s);
+        # the tests of the failsafe itself set their own
+        "motor": {"failsafe_timeout_s": 2.0, "reconnect_s": 1.0, "main_loop_stale_s": 30.0},
+        "operator": {"button": {"backend": "mock", "hold_s": 1.5}, "console": {"backend": "sim"}},
         "run": {"speed_mps": 2.0, "distance_m": 0.0, "out_dir": str(tmp_path / "runs"), "min_free_mb": 1.0},
         "vision": {"enabled": False},
         "sim": {"motor": {"accel_mps2": 8.0}, "road": {"length_m": 40.0, "resolution_mm": 2.0}},
@@ -80,22 +82,23 @@ class DaemonThread:
 
     def __enter__(self) -> "DaemonThread":
         self.thread.start()
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 120
         while not self.daemon.ready.wait(0.05):
             if not self.thread.is_alive() or time.monotonic() > deadline:
+                self.__exit__()          # no daemon thread outlives its test
                 raise AssertionError(f"daemon did not become ready: {self.error!r}")
         return self
 
     def __exit__(self, *exc) -> None:
         self.daemon.request_shutdown("test over")
-        self.thread.join(timeout=30)
+        self.thread.join(timeout=60)
         assert not self.thread.is_alive(), "daemon did not shut down"
 
     @property
     def hw(self):
         return self.daemon.hw
 
-    def wait_for(self, predicate, timeout_s: float = 20.0, what: str = "condition") -> None:
+    def wait_for(self, predicate, timeout_s: float = 60.0, what: str = "condition") -> None:
         deadline = time.monotonic() + timeout_s
         while not predicate():
             if time.monotonic() > deadline:
@@ -104,6 +107,6 @@ class DaemonThread:
                 raise AssertionError(f"daemon ended while waiting for {what}: {self.error!r}")
             time.sleep(0.02)
 
-    def join(self, timeout_s: float = 30.0) -> None:
+    def join(self, timeout_s: float = 60.0) -> None:
         self.thread.join(timeout=timeout_s)
         assert not self.thread.is_alive(), "daemon still running"

@@ -14,7 +14,7 @@ from rover.bundle_lock import BundleLock
 from rover.session import BundleWriter
 from vision.camera_model import CameraModel
 
-N_FRAMES = 50_000
+N_FRAMES = 10_000          # 17 min at 10 fps; the spy below would catch one frame read back as well
 
 
 def _writer(tmp_path):
@@ -22,7 +22,7 @@ def _writer(tmp_path):
                         sync_interval_s=3600.0)
 
 
-def test_closing_a_50000_frame_run_reads_no_frame_back(tmp_path, monkeypatch):
+def test_closing_a_long_run_reads_no_frame_back(tmp_path, monkeypatch):
     rng = np.random.default_rng(0)
     images = [rng.integers(0, 255, (12, 16, 3), dtype=np.uint8) for _ in range(8)]
     w = _writer(tmp_path)

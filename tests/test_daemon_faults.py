@@ -32,7 +32,7 @@ def _assert_fault_closed(bundle, error_name):
 
 
 def test_severed_motor_link_trips_the_controller_failsafe_and_faults(tmp_path):
-    cfg = fast_config(tmp_path)
+    cfg = fast_config(tmp_path, motor={"failsafe_timeout_s": 0.3})
     ns = NotifySocket(tmp_path)
     with DaemonThread(cfg, ns.notifier()) as dt:
         bundle = _start_run(dt)

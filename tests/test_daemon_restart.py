@@ -30,7 +30,7 @@ def test_first_runs_after_a_restart_with_the_failsafe_latched_do_not_fault(tmp_p
     monkeypatch.setattr(daemon_mod, "make_onboard_vision", _slow_model_load)
     # slow heartbeats and quick frames: a frame recorded right after SET_SPEED meets the
     # newest odometry sample from before it (motors disabled)
-    cfg = fast_config(tmp_path, camera={"fps": 30.0}, motor={"heartbeat_hz": 1.0, "failsafe_timeout_s": 3.0})
+    cfg = fast_config(tmp_path, camera={"fps": 30.0}, motor={"heartbeat_hz": 1.0, "failsafe_timeout_s": 5.0})
     dt = DaemonThread(cfg)
     dt.daemon = Daemon(cfg, None, open_devices=_open_with_tripped_controller)
     with dt:

@@ -57,7 +57,7 @@ def test_button_press_toggles_and_a_hold_stops_now(tmp_path):
         assert d.state == State.IDLE
         button.tap(0.1)
         dt.wait_for(lambda: d.state == State.RUNNING, what="second run")
-        button.hold(1.0)                 # longer than hold_s: stop now
+        button.hold(2.5)                 # longer than hold_s (1.5 s): stop now
         dt.wait_for(lambda: d.runs_done == 2, what="second run closed")
     assert dt.error is None
     first, second = (BundleReader(b).manifest() for b in d.bundles)
@@ -70,7 +70,7 @@ def test_button_press_toggles_and_a_hold_stops_now(tmp_path):
     assert dt.hw is not None
 
 
-def _expect(client, predicate, timeout_s=3.0):
+def _expect(client, predicate, timeout_s=30.0):
     """Lines up to and including the first one matching ``predicate``."""
     deadline = time.monotonic() + timeout_s
     seen = []

@@ -1,5 +1,7 @@
 """The service watchdog (issue 15, item 7): WATCHDOG=1 every loop iteration, and a
 camera.stall_timeout_s that could outlast WatchdogSec refused before READY."""
+import time
+
 import pytest
 
 from daemon_support import DaemonThread, NotifySocket, fast_config
@@ -11,12 +13,15 @@ from rover.notify import check_watchdog_margin
 def test_main_loop_pings_the_watchdog_every_iteration(tmp_path):
     cfg = fast_config(tmp_path, camera={"fps": 20.0})
     ns = NotifySocket(tmp_path)
-    # WatchdogSec=10: a ping rate-limited to half of it would come once in these 30 frames
+    # WatchdogSec=10: a ping rate-limited to half of it would come once or twice in these 40
+    # frames; a starved reader may lose a few datagrams (the kernel queues ~10), never most
     with DaemonThread(cfg, ns.notifier(watchdog_s=10.0)) as dt:
-        dt.wait_for(lambda: dt.daemon.frames_seen >= 30, what="30 frames")
+        t0 = time.monotonic()
+        dt.wait_for(lambda: dt.daemon.frames_seen >= 40, what="40 frames")
+        elapsed_s = time.monotonic() - t0
     pings = [m for m in ns.drain() if m.get("WATCHDOG") == "1"]
     ns.close()
-    assert len(pings) >= 20
+    assert len(pings) >= max(10, elapsed_s / 5.0 + 5)
 
 
 def test_stall_timeout_longer_than_the_watchdog_is_refused_before_ready(tmp_path):

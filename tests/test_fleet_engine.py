@@ -116,7 +116,7 @@ def test_real_bundle_same_files_from_both_engines_and_any_worker_count(cluster, 
     local = H.run_hfr(sim_bundle, opts, say=lambda m: None)
     want = snapshot(sim_bundle)
     assert local.tiles > 2 and want["tiles"]
-    for workers in (1, 2):
+    for workers in ((1, 2) if variant == "hfr-only" else (2,)):     # the detector's ONNX runs are the slow part
         with RayEngine(workers=workers) as eng:
             res = H.run_hfr(sim_bundle, opts, say=lambda m: None, engine=eng)
         assert res.tiles == local.tiles

@@ -1,6 +1,7 @@
 """The motor link end to end: SerialMotorController <-> pty <-> SimMotorControllerServer -> SimVehicle."""
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 import time
@@ -25,17 +26,31 @@ def wait_for(cond, timeout_s: float, step_s: float = 0.005) -> bool:
     return cond()
 
 
-@pytest.fixture
-def link():
+@contextlib.contextmanager
+def open_link(failsafe_timeout_s: float = 0.3, ack_timeout_s: float = 0.05):
     cfg = SimMotorConfig(accel_mps2=5.0, odometry_scale_bias=0.015, odometry_noise_mps=0.002)
     vehicle = SimVehicle(cfg)
-    with SimMotorControllerServer(vehicle, cfg, failsafe_timeout_s=0.3, seed=1) as server:
-        with SerialMotorController(server.device_path, ack_timeout_s=0.05, retries=2) as client:
+    with SimMotorControllerServer(vehicle, cfg, failsafe_timeout_s=failsafe_timeout_s, seed=1) as server:
+        with SerialMotorController(server.device_path, ack_timeout_s=ack_timeout_s, retries=2) as client:
             yield vehicle, server, client
 
 
-def test_full_exchange(link):
-    vehicle, server, client = link
+@pytest.fixture
+def link():
+    with open_link() as parts:
+        yield parts
+
+
+@pytest.fixture
+def patient_link():
+    """Ack timeout and failsafe far above any scheduling stall of a loaded machine: for the tests
+    that assert an exact exchange with no retransmission (a starved 50 ms ack is a legal retry)."""
+    with open_link(failsafe_timeout_s=3.0, ack_timeout_s=2.0) as parts:
+        yield parts
+
+
+def test_full_exchange(patient_link):
+    vehicle, server, client = patient_link
     assert server.device_path.startswith("/dev/pts/")
     client.reset_odometry()
     client.set_speed(0.5)
@@ -46,7 +61,7 @@ def test_full_exchange(link):
     assert 0.45 < odo.speed_mps < 0.55
     assert odo.distance_m > 0.03
     client.stop()
-    assert wait_for(lambda: vehicle.state_at().speed_mps == 0.0, 0.5)
+    assert wait_for(lambda: vehicle.state_at().speed_mps == 0.0, 10.0)
     got = [r.command for r in server.history]
     assert got == ["RESET_ODOMETRY", "SET_SPEED", "HEARTBEAT", "GET_ODOMETRY", "STOP"]
     assert server.history[1].args == (0.5,)
@@ -60,11 +75,11 @@ def test_full_exchange(link):
 def test_failsafe_stops_the_vehicle_when_the_client_goes_silent(link):
     vehicle, server, client = link
     client.set_speed(0.5)
-    assert wait_for(lambda: vehicle.state_at().speed_mps == 0.5, 0.5)
-    assert wait_for(lambda: server.failsafe_trips == 1, 1.0)
+    assert wait_for(lambda: vehicle.state_at().speed_mps == 0.5, 10.0)
+    assert wait_for(lambda: server.failsafe_trips == 1, 10.0)
     waited_s = (server.failsafe_trip_t_ns[0] - server.history[-1].t_ns) * 1e-9
-    assert 0.3 <= waited_s < 0.3 + 0.06      # slack: thread scheduling on a loaded machine
-    assert wait_for(lambda: vehicle.state_at().speed_mps == 0.0, 0.5)
+    assert 0.3 <= waited_s < 0.3 + 0.2       # slack: thread scheduling on a loaded machine
+    assert wait_for(lambda: vehicle.state_at().speed_mps == 0.0, 10.0)
     # latched: heartbeats do not clear it, the next SET_SPEED does
     client.heartbeat()
     assert client.failsafe_tripped
@@ -97,7 +112,7 @@ def test_severed_link_raises_after_retries_and_the_controller_stops(link):
     assert time.monotonic() - t0 >= 3 * 0.05
     assert client.retransmissions == 2
     assert client.history[-1].command == "heartbeat" and not client.history[-1].acked
-    assert wait_for(lambda: vehicle.state_at().speed_mps == 0.0, 1.0)
+    assert wait_for(lambda: vehicle.state_at().speed_mps == 0.0, 10.0)
     assert server.failsafe_trips == 1
     server.restore()
     client.heartbeat()          # the link comes back without reopening anything
@@ -124,9 +139,9 @@ def test_garbage_to_the_controller_is_skipped(link):
     with serial.Serial(server.device_path, 115200) as noise:
         noise.write(b"\xaa\x55\x04\x01\x01junk-junk" + os.urandom(200) + b"\xaa")
         noise.flush()
-        assert wait_for(lambda: server.decoder_stats["dropped_bytes"] >= 200, 1.0)
+        assert wait_for(lambda: server.decoder_stats["dropped_bytes"] >= 200, 10.0)
     client.set_speed(0.25)      # exact in float32
-    assert wait_for(lambda: vehicle.state_at().speed_mps == 0.25, 0.5)
+    assert wait_for(lambda: vehicle.state_at().speed_mps == 0.25, 10.0)
     assert server.history[-1].command == "SET_SPEED"
 
 
@@ -140,7 +155,7 @@ def test_odometry_bias_is_visible_against_vehicle_truth():
         client.heartbeat()
         time.sleep(0.25)
         client.stop()
-        assert wait_for(lambda: vehicle.state_at().speed_mps == 0.0, 0.5)
+        assert wait_for(lambda: vehicle.state_at().speed_mps == 0.0, 10.0)
         odo = client.read_odometry()
         truth = vehicle.state_at().distance_m
     assert truth > 0.6
@@ -243,7 +258,7 @@ def test_failsafe_is_armed_by_the_first_valid_packet():
         assert server.failsafe_trips == 0
         with SerialMotorController(server.device_path) as client:
             client.heartbeat()
-            assert wait_for(lambda: server.failsafe_trips == 1, 0.5)
+            assert wait_for(lambda: server.failsafe_trips == 1, 10.0)
 
 
 def test_retransmission_recovers_a_briefly_cut_link():

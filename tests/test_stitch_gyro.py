@@ -1,6 +1,7 @@
 """Gyro fusion in the stitcher (issue 12): the gyro's rotation between the frames of each link is a
 prior on that link's rotation in the windowed adjustment, with the gyro's bias (which makes its
 absolute heading drift) estimated against the chain."""
+import functools
 import math
 
 import numpy as np
@@ -21,17 +22,15 @@ def test_gyro_bias_is_the_rate_of_gyro_minus_chain():
     assert gyro_bias(short) is None
 
 
-def _drive(tmp_path, gyro_sigma_rad, n=56):
-    """A straight simulated drive (0.15 m and 0.5 s between frames, heading wandering a little) fed to
-    the stitcher with a gyro whose heading is the truth plus a bias of 2e-4 rad/s and a 3 mrad wiggle
-    of 6 s period that the images do not show. Returns t_s, the chain's heading error per frame (its
-    pose after the last adjustment that moved it) and the wiggle."""
-    import cv2
+@functools.lru_cache(maxsize=1)
+def _straight_drive(n: int = 56):
+    """A straight simulated drive (0.15 m and 0.5 s between frames, heading wandering a little), with
+    a gyro whose heading is the truth plus a bias of 2e-4 rad/s and a 3 mrad wiggle of 6 s period that
+    the images do not show. Rendered once: both stitches of the test below read the same frames."""
     from drivers.sim.render import CameraPose, GroundRenderer
     from drivers.sim.road import VirtualRoad
     from core.config import load_config
     from vision.camera_model import CameraModel
-    from vision.stitch import Stitcher
     cfg = load_config(None, {"sim": {"road": {"length_m": 0.15 * n + 3.0, "width_m": 1.2, "seed": 11}}})
     cam = CameraModel.default(800, 600)
     ren = GroundRenderer(cam, VirtualRoad(cfg.sim.road), prefetch=False)
@@ -41,16 +40,24 @@ def _drive(tmp_path, gyro_sigma_rad, n=56):
     gyro = head + 2e-4 * t + wiggle
     x = 0.4 + 0.15 * np.arange(n)
     y = np.concatenate([[0.0], np.cumsum(0.15 * np.sin(head[:-1]))])
+    images = [ren.render(CameraPose(float(x[k]), float(y[k]), cam.height_m, float(head[k]), cam.tilt_deg),
+                         motion_blur=False) for k in range(n)]
+    return cfg, cam, t, head, wiggle, gyro, x, images
+
+
+def _drive(tmp_path, gyro_sigma_rad):
+    """The drive above fed to the stitcher. Returns t_s, the chain's heading error per frame (its
+    pose after the last adjustment that moved it) and the wiggle."""
+    from vision.stitch import Stitcher
+    cfg, cam, t, head, wiggle, gyro, x, images = _straight_drive()
     final = {}
     with Stitcher(cfg.vision.stitch, cam, tmp_path, gyro_sigma_rad=gyro_sigma_rad) as st:
-        for k in range(n):
-            img = ren.render(CameraPose(float(x[k]), float(y[k]), cam.height_m, float(head[k]), cam.tilt_deg),
-                             motion_blur=False)
+        for k, img in enumerate(images):
             pl = st.add(k, int(1e9 * (10.0 + t[k])), img, float(x[k] - x[0]), float(gyro[k]))
             assert pl.rung in ("first", "keyframe", "previous", "dense"), pl.reason
             for w in st.chain.frames:            # the adjusted poses (placements.csv has them as placed)
                 final[w.index] = math.atan2(w.H[1, 0], w.H[0, 0])
-    ang = np.array([final[k] for k in range(n)])
+    ang = np.array([final[k] for k in range(len(images))])
     # BEV y grows to the right: a heading increase is a negative rotation of the BEV in the strip
     return t, (ang[0] - ang) - (head - head[0]), wiggle
 

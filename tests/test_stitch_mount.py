@@ -172,15 +172,69 @@ def _drive(bundle, out, **stitch):
             yield k, st, pl, before, bool(k) and st._ref.index == rec.index != before
 
 
-def test_keyframe_links_use_the_finer_keypoints(vibrating, tmp_path):
-    finer = promoted = 0
-    for k, st, pl, before, new_kf in _drive(vibrating, tmp_path, fine_keyframe_link=True):
-        assert st.fine.params.scale > st.registrar.params.scale
-        if new_kf and pl.rung == "keyframe":
-            promoted += 1
-            assert st._ref.fine is not None and len(st._ref.fine.xy) > len(st._ref.features.xy)
-            finer += int(pl.inliers > st.last_registration[1].inliers)
-    assert promoted >= 5 and finer >= 0.8 * promoted
+def _observe(k, st, pl, before, new_kf, track_calls):
+    """What the drive tests below look at, taken from the stitcher after frame k."""
+    ref = st._ref
+    last = st.chain.frames[-1] if st.chain.frames else None
+    reg = st.last_registration
+    return dict(
+        k=k, index=pl.index, rung=pl.rung, pitch=pl.pitch_rad, before=before, new_kf=new_kf,
+        inliers=pl.inliers, reg_inliers=reg[1].inliers if reg is not None and reg[1] is not None else None,
+        fine_finer=st.fine.params.scale > st.registrar.params.scale,
+        ref_fine=None if ref is None or ref.fine is None else len(ref.fine.xy),
+        ref_features=None if ref is None else len(ref.features.xy),
+        ref_gray=None if ref is None or ref.gray is None else ref.gray.shape,
+        bev_shape=(st.rect.height, st.rect.width), min_inliers=st.cfg.min_inliers,
+        links=[] if last is None else [(j, len(src)) for j, src, *_ in last.links],
+        track_calls=list(track_calls))
+
+
+class Drives:
+    """Each stitch configuration of the vibrating road driven once for the whole module (a drive
+    is seconds): the frames' observations and the output folder, by name."""
+
+    CONFIGS = {
+        "default": {},                                                  # mount solve, fine + tracked link, gate 3
+        "gate8": {"chain_min_frames_per_keyframe": 8.0},                # gate above the 6 frames per keyframe
+        "untracked_cross": {"keyframe_link_track_px": 0, "cross_links": 2},
+    }
+
+    def __init__(self, bundle: Path, root: Path):
+        self.bundle, self.root, self._seen = bundle, root, {}
+
+    def __call__(self, name: str) -> tuple[list[dict], Path]:
+        if name not in self._seen:
+            import vision.stitch as stitch_mod
+            calls: list[int] = []
+            real = stitch_mod.track
+
+            def spy(*a, **kw):
+                got = real(*a, **kw)
+                calls.append(len(got[0]))
+                return got
+            stitch_mod.track = spy
+            try:
+                out = self.root / name
+                obs = [_observe(*step, calls) for step in _drive(self.bundle, out, **self.CONFIGS[name])]
+            finally:
+                stitch_mod.track = real
+            self._seen[name] = (obs, out)
+        return self._seen[name]
+
+
+@pytest.fixture(scope="module")
+def drives(vibrating, tmp_path_factory):
+    return Drives(vibrating, tmp_path_factory.mktemp("drives"))
+
+
+def test_keyframe_links_use_the_finer_keypoints(drives):
+    obs, _ = drives("default")
+    assert all(o["fine_finer"] for o in obs)
+    promoted = [o for o in obs if o["new_kf"] and o["rung"] == "keyframe"]
+    for o in promoted:
+        assert o["ref_fine"] is not None and o["ref_fine"] > o["ref_features"]
+    finer = sum(int(o["inliers"] > o["reg_inliers"]) for o in promoted)
+    assert len(promoted) >= 5 and finer >= 0.8 * len(promoted)
 
 
 def test_link_fit_with_the_mount_held_corrects_only_the_older_frame(model):
@@ -196,44 +250,35 @@ def test_link_fit_with_the_mount_held_corrects_only_the_older_frame(model):
     assert np.linalg.norm(apply_h(fit_rigid(src, dst), o) - apply_h(pose, o)) > 2.0
 
 
-def _stitch_poses(bundle, out, **stitch):
-    pitches = [pl.pitch_rad for _, _, pl, _, _ in _drive(bundle, out, **stitch)]
-    return np.loadtxt(out / "strip" / "trajectory.csv", delimiter=",", skiprows=1, ndmin=2), np.array(pitches)
-
-
-def test_mount_solve_is_gated_by_frames_per_keyframe(vibrating, tmp_path):
+def test_mount_solve_is_gated_by_frames_per_keyframe(drives):
     """0.5 m/s at 10 fps leaves 6 frames per 0.3 m keyframe: a gate of 8 solves the mounts only
-    while the rover speeds up from rest (the first second) and holds them after; a gate of 4
-    solves them all the way."""
-    _, held_pitch = _stitch_poses(vibrating, tmp_path / "held", mount_solve=True, chain_min_frames_per_keyframe=8.0)
-    _, solved_pitch = _stitch_poses(vibrating, tmp_path / "solved", mount_solve=True, chain_min_frames_per_keyframe=4.0)
+    while the rover speeds up from rest (the first second) and holds them after; the default
+    gate of 3 solves them all the way."""
+    held_pitch = np.array([o["pitch"] for o in drives("gate8")[0]])
+    solved_pitch = np.array([o["pitch"] for o in drives("default")[0]])
     assert np.abs(held_pitch[1:8]).max() > 1e-4            # speeding up: many frames per keyframe
     assert not held_pitch[30:].any()                       # at 0.5 m/s: held
     assert (np.abs(solved_pitch[30:]) > 1e-4).mean() > 0.5
 
 
-def test_a_new_keyframe_is_also_linked_to_the_frames_between(vibrating, tmp_path):
+def test_a_new_keyframe_is_also_linked_to_the_frames_between(drives):
     """stitch.cross_links: a keyframe's window entry carries its link to the old keyframe and
     links to frames between the two (registered, so inlier pairs of overlapping views)."""
-    crossed = keyframes = 0
-    for k, st, pl, before, new_kf in _drive(vibrating, tmp_path, cross_links=2):
-        if new_kf:
-            keyframes += 1
-            links = st.chain.frames[-1].links
-            older = {j for j, *_ in links}
-            assert before in older                       # the keyframe-to-keyframe link stays
-            crossed += int(len(older) == 3 and all(before < j < pl.index for j in older - {before}))
-            assert all(len(src) >= st.cfg.min_inliers // 2 for _, src, *_ in links)
-    assert keyframes >= 5 and crossed >= 0.8 * keyframes
+    new = [o for o in drives("untracked_cross")[0] if o["new_kf"]]
+    crossed = 0
+    for o in new:
+        older = {j for j, _ in o["links"]}
+        assert o["before"] in older                      # the keyframe-to-keyframe link stays
+        crossed += int(len(older) == 3 and all(o["before"] < j < o["index"] for j in older - {o["before"]}))
+        assert all(n >= o["min_inliers"] // 2 for _, n in o["links"])
+    assert len(new) >= 5 and crossed >= 0.8 * len(new)
 
 
-def test_the_gate_switches_the_fine_link_off_at_few_frames_per_keyframe(vibrating, tmp_path):
-    for gate, expect_fine in ((8.0, False), (4.0, True)):
-        fine = [st._ref.fine is not None
-                for k, st, _, _, new_kf in _drive(vibrating, tmp_path / f"g{gate:g}", fine_keyframe_link=True,
-                                                   chain_min_frames_per_keyframe=gate)
-                if k >= 30 and new_kf]                       # a keyframe at 0.5 m/s
-        assert fine and all(f == expect_fine for f in fine), (gate, fine)
+def test_the_gate_switches_the_fine_link_off_at_few_frames_per_keyframe(drives):
+    for name, expect_fine in (("gate8", False), ("default", True)):
+        fine = [o["ref_fine"] is not None for o in drives(name)[0]
+                if o["k"] >= 30 and o["new_kf"]]                 # a keyframe at 0.5 m/s
+        assert fine and all(f == expect_fine for f in fine), (name, fine)
 
 
 def test_frames_between_keyframes_are_not_hoarded(vibrating, tmp_path):
@@ -244,43 +289,37 @@ def test_frames_between_keyframes_are_not_hoarded(vibrating, tmp_path):
     rd = BundleReader(vibrating)
     rec = rd.frames()[40]
     img = rd.read_image(rec)
-    for links, most in ((0, 0), (2, RoverConfig().vision.stitch.ba_window)):
+    window = RoverConfig().vision.stitch.ba_window
+    for links, most in ((0, 0), (2, window)):
         cfg = RoverConfig().vision.stitch
         cfg.cross_links = links
         with Stitcher(cfg, rd.camera(), tmp_path / f"x{links}") as st:
-            for k in range(60):                      # standing still: the same view, the same odometry
+            for k in range(window + 10):             # standing still: the same view, the same odometry
                 st.add(k, rec.t_ns + k * 100_000_000, img, 1.0)
             assert len(st._between) == most
 
 
-def test_keyframe_links_are_tracked_and_keep_the_track(vibrating, tmp_path, monkeypatch):
+def test_keyframe_links_are_tracked_and_keep_the_track(drives, vibrating):
     """stitch.keyframe_link_track_px: every fine keyframe link is tracked from the new keyframe's
     corners, the keyframe keeps its BEV for it (and only then), the adjustment gets the tracked pairs,
     and the camera track holds its lateral place."""
     import vision.stitch as stitch_mod
-    calls = []
-    real = stitch_mod.track
-
-    def spy(*a, **kw):
-        out = real(*a, **kw)
-        calls.append(len(out[0]))
-        return out
-    monkeypatch.setattr(stitch_mod, "track", spy)
+    obs, out = drives("default")
     fine = seen = 0
-    for k, st, pl, before, new_kf in _drive(vibrating, tmp_path / "on", keyframe_link_track_px=25):
-        if new_kf and pl.rung == "keyframe":
+    for o in obs:
+        if o["new_kf"] and o["rung"] == "keyframe":
             fine += 1
-            assert st._ref.gray is not None and st._ref.gray.shape == (st.rect.height, st.rect.width)
+            assert o["ref_gray"] == o["bev_shape"]
+        calls = o["track_calls"]
         if len(calls) > seen:                         # this frame's link was tracked: the adjustment has its pairs
-            assert len(st.chain.frames[-1].links[0][1]) == min(calls[-1], stitch_mod.TRACK_LINK_POINTS)
+            assert o["links"][0][1] == min(calls[-1], stitch_mod.TRACK_LINK_POINTS)
             seen = len(calls)
+    calls = obs[-1]["track_calls"]
     assert fine >= 5 and len(calls) >= fine - 1
     assert min(calls) >= 300                          # textured road: many more pairs than keypoint inliers
-    calls.clear()
-    for k, st, pl, before, new_kf in _drive(vibrating, tmp_path / "off", keyframe_link_track_px=0):
-        assert st._ref is None or st._ref.gray is None
-    assert not calls
-    traj = np.loadtxt(tmp_path / "on" / "strip" / "trajectory.csv", delimiter=",", skiprows=1, ndmin=2)
+    off, _ = drives("untracked_cross")
+    assert all(o["ref_gray"] is None for o in off) and not off[-1]["track_calls"]
+    traj = np.loadtxt(out / "strip" / "trajectory.csv", delimiter=",", skiprows=1, ndmin=2)
     truth = _truth(vibrating)
     err = traj[:, 2:4] - np.array([truth[int(t)] for t in traj[:, 1]])
     # along the track the vibration's jumps stay (the frames' mount is not solved), across it the chain holds

@@ -151,6 +151,10 @@ def test_uploads_expired_on_the_server_are_sent_again(tmp_path):
         time.sleep(0.6)
         srv.start()                       # start-up removes the expired partial uploads
         assert list((data / "partial").iterdir()) == []
+        # the re-send runs against the usual expiry: at 0.5 s, a starved machine would see the
+        # new uploads expire between their chunks
+        srv.stop()
+        srv = IngestProcess(data, tokens, None, "--no-worker").start()
         up = BundleUploader(bundle, srv.url, TOKENS["rover01"], chunk_bytes=CHUNK)
         assert up.upload().delivered
         assert up.stats.bytes_already_on_server == 0 and up.stats.bytes_sent == up.stats.bytes_total

@@ -20,7 +20,7 @@ from pathlib import Path
 from core.errors import ClusterError
 
 START_TIMEOUT_S = 90.0
-STOP_TIMEOUT_S = 10.0
+STOP_TIMEOUT_S = 5.0
 
 
 def _ray_cli() -> list[str]:
@@ -90,13 +90,17 @@ class LocalCluster:
             time.sleep(0.2)
 
     def close(self) -> None:
-        # workers first, the head last: each `ray start --block` stops its own node on SIGTERM;
-        # whatever of its session is left after that is killed
-        for p in reversed(self._procs):
+        # every node at once: each `ray start --block` stops its own node on SIGTERM, within one
+        # shared deadline (after tasks from other drivers a node was seen taking over 10 s, one
+        # after the other); whatever of its session is left after that is killed
+        procs, self._procs = list(reversed(self._procs)), []
+        for p in procs:
             if p.poll() is None:
                 p.terminate()
+        t_end = time.monotonic() + STOP_TIMEOUT_S
+        for p in procs:
             try:
-                p.wait(timeout=STOP_TIMEOUT_S)
+                p.wait(timeout=max(0.0, t_end - time.monotonic()))
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
@@ -104,7 +108,6 @@ class LocalCluster:
                 os.killpg(p.pid, signal.SIGKILL)
             except (ProcessLookupError, PermissionError):
                 pass
-        self._procs = []
 
     def __enter__(self) -> "LocalCluster":
         return self

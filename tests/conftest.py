@@ -1,0 +1,31 @@
+"""Suite-wide: thread pools capped at two before numpy, OpenCV or onnxruntime start theirs.
+
+A CI box may report many more cores than its CPU quota grants; a pool per reported core then
+thrashes, and every timing-sensitive test (heartbeats, failsafe, pacing) starves with it.
+"""
+from __future__ import annotations
+
+import os
+
+_THREADS = str(max(1, min(2, len(os.sched_getaffinity(0)))))
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
+    os.environ.setdefault(_var, _THREADS)
+
+import cv2  # noqa: E402  (after the environment above)
+
+cv2.setNumThreads(int(_THREADS))
+
+import logging  # noqa: E402
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _root_logger_restored():
+    """A CLI run in-process installs a stderr handler bound to that test's captured stream;
+    left on the root logger, every later test's log lines would hit a closed file."""
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    yield
+    root.handlers[:] = handlers
+    root.setLevel(level)
