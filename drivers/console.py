@@ -27,6 +27,7 @@ import unicodedata
 from collections import deque
 
 from drivers.base import OperatorEvent, OperatorInput, drain
+from drivers.serial_write import PortStalled, write_all
 from drivers.sim.pty import PtyPair
 from core.errors import HardwareError, SerialLinkError
 
@@ -40,6 +41,7 @@ HELP_TEXT = ("commands: start (begin a run), stop (end the run), status (state a
 _EDIT_KEYS = b"\x08\x7f"            # backspace, DEL
 _READ_SLICE_S = 0.05
 STALL_BACKOFF_S = 2.0
+WRITE_TIMEOUT_S = 0.05          # no byte taken for this long: nobody reads
 REOPEN_FIRST_S = 0.2
 REOPEN_MAX_S = 5.0
 
@@ -70,9 +72,9 @@ class ConsoleInput(OperatorInput):
         self.rejected_lines = 0
 
     def _open(self):
-        # a short write timeout: an operator who stopped reading must not stall the daemon
-        return self._serial_mod.Serial(self.port, baudrate=self.baud, timeout=_READ_SLICE_S, write_timeout=0.05,
-                                       exclusive=True)
+        # writes go through write_all with a short timeout (WRITE_TIMEOUT_S): an operator who
+        # stopped reading must not stall the daemon
+        return self._serial_mod.Serial(self.port, baudrate=self.baud, timeout=_READ_SLICE_S, exclusive=True)
 
     @property
     def connected(self) -> bool:
@@ -99,9 +101,9 @@ class ConsoleInput(OperatorInput):
                 self.failed_writes += 1         # hung up, or nobody reads
                 return
             try:
-                self._ser.write(data)
+                write_all(self._ser.fileno(), data, WRITE_TIMEOUT_S)
             except (self._serial_mod.SerialException, OSError) as e:
-                if isinstance(e, self._serial_mod.SerialTimeoutException):
+                if isinstance(e, PortStalled):
                     # nobody reads: stop paying the write timeout on every message for a while
                     self.write_timeouts += 1
                     self._stalled_until = time.monotonic() + STALL_BACKOFF_S

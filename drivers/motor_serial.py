@@ -19,6 +19,7 @@ import time
 from collections import deque
 
 from drivers.base import CommandRecord, MotorController, Odometry
+from drivers.serial_write import write_all
 from drivers.motor_protocol import (Cmd, Decoder, NackCode, Packet, Status, command_name, encode,
                                     parse_ack, parse_odometry, speed_payload)
 from core.errors import HardwareError, MotorLinkLostError, ProtocolError, SerialLinkError
@@ -63,8 +64,7 @@ class SerialMotorController(MotorController):
     def _open(self) -> None:
         # exclusive: a second daemon must not interleave frames on the same controller
         self._ser = self._serial_mod.Serial(self.port, baudrate=self.baud,
-                                            timeout=min(_READ_SLICE_S, self.ack_timeout_s),
-                                            write_timeout=max(0.5, self.ack_timeout_s), exclusive=True)
+                                            timeout=min(_READ_SLICE_S, self.ack_timeout_s), exclusive=True)
 
     def _drop_port(self) -> None:
         """The port failed: close it; the next request opens it again."""
@@ -155,7 +155,7 @@ class SerialMotorController(MotorController):
 
     def _write(self, frame: bytes) -> None:
         try:
-            self._ser.write(frame)
+            write_all(self._ser.fileno(), frame, max(0.5, self.ack_timeout_s))
         except (self._serial_mod.SerialException, OSError) as e:
             self._drop_port()
             raise MotorLinkLostError(f"motor controller on {self.port}: write failed: {e}") from e

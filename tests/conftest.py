@@ -1,7 +1,10 @@
-"""Suite-wide: thread pools capped at two before numpy, OpenCV or onnxruntime start theirs.
+"""Suite-wide: BLAS/OpenMP pools on one thread and OpenCV's at most two, before numpy, OpenCV or
+onnxruntime start theirs, for this process and every subprocess a test starts.
 
 A CI box may report many more cores than its CPU quota grants; a pool per reported core then
-thrashes, and every timing-sensitive test (heartbeats, failsafe, pacing) starves with it.
+thrashes, and an idle OpenBLAS thread spins after its products (seen on the rover: d141838, the
+reason rover.service sets OPENBLAS_NUM_THREADS=1): every timing-sensitive test (heartbeats, the
+controller failsafe, frame pacing) starves with it.
 """
 from __future__ import annotations
 
@@ -9,7 +12,7 @@ import os
 
 _THREADS = str(max(1, min(2, len(os.sched_getaffinity(0)))))
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
-    os.environ.setdefault(_var, _THREADS)
+    os.environ.setdefault(_var, "1")
 
 import cv2  # noqa: E402  (after the environment above)
 

@@ -187,8 +187,8 @@ def test_unknown_command_and_bad_payload_are_nacked():
                                                    (Cmd.SET_SPEED, NackCode.BAD_PAYLOAD)]
 
 
-def test_thread_safe_under_concurrent_callers(link):
-    _, server, client = link
+def test_thread_safe_under_concurrent_callers(patient_link):
+    _, server, client = patient_link
     errors: list[BaseException] = []
 
     def hammer(fn):
