@@ -1,10 +1,13 @@
-"""kill -9 of a running `rover run` at random moments: bundle readable, <= 1 s of frames lost, repairable."""
+"""kill -9 of a running `rover run` at random moments: bundle readable, no frame lost that the daemon
+had reported recorded, repairable."""
 import os
 import random
+import re
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -29,32 +32,46 @@ def _rover(*args):
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
-def test_kill_9_mid_run_loses_at_most_a_second_and_repair_makes_it_sound(tmp_path, seed):
+def test_kill_9_mid_run_loses_at_most_the_frame_in_flight_and_repair_makes_it_sound(tmp_path, seed):
     out = tmp_path / "runs"
     cfg = _config(tmp_path, out)
     sock_path = str(tmp_path / "notify.sock")
     srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     srv.bind(sock_path)
+    srv.settimeout(0.05)
+    reported = {"ready": False, "run_frames": 0}        # what the daemon said it had recorded
+    stop = threading.Event()
+
+    def listen():                   # as systemd does: read every datagram (the kernel queues ~10)
+        while not stop.is_set():
+            try:
+                msg = srv.recv(65536).decode()
+            except (socket.timeout, BlockingIOError):
+                continue
+            reported["ready"] |= "READY=1" in msg
+            m = re.search(r"\brun_frames=(\d+)", msg)
+            if m:
+                reported["run_frames"] = max(reported["run_frames"], int(m.group(1)))
+    listener = threading.Thread(target=listen, daemon=True)
+    listener.start()
     env = dict(os.environ, NOTIFY_SOCKET=sock_path)
     p = subprocess.Popen([sys.executable, "-m", "rover.cli", "run", "--config", str(cfg)],
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     try:
-        srv.settimeout(60)
-        while b"READY=1" not in srv.recv(4096):
-            pass
-        srv.close()                              # later notifications are dropped, never blocking
-        # a random moment of the run: from its first frames to a few seconds in
-        deadline = time.monotonic() + 30
-        while not list(out.glob("*/frames.csv")) and time.monotonic() < deadline:
+        # a random moment of the run: from its first recorded frames to a few seconds in
+        deadline = time.monotonic() + 120
+        while reported["run_frames"] < 1 and p.poll() is None and time.monotonic() < deadline:
             time.sleep(0.02)
         time.sleep(random.Random(seed).uniform(0.0, 3.0))
-        t_kill_ns = time.monotonic_ns()
         os.kill(p.pid, signal.SIGKILL)
         p.wait(timeout=10)
     finally:
         if p.poll() is None:
             p.kill()
         p.stderr.close()
+        stop.set()
+        listener.join(5)
+        srv.close()
     assert p.returncode == -signal.SIGKILL
     (bundle,) = out.iterdir()
 
@@ -66,9 +83,13 @@ def test_kill_9_mid_run_loses_at_most_a_second_and_repair_makes_it_sound(tmp_pat
     names = {f.name for f in (bundle / "frames").iterdir() if not f.name.startswith(".")}
     assert names >= {rec.file.split("/")[1] for rec in frames}
     rd.speed(), rd.pose(), rd.events(), rd.camera()
-    if frames:
-        # the last frame on disk was exposed at most one second before the kill
-        assert (t_kill_ns - frames[-1].t_ns) / 1e9 <= 1.0, "more than the last second of frames lost"
+    # every frame the daemon had reported recorded (STATUS run_frames, sent after each frame's
+    # frames.csv line) is on disk: the kill lost at most the frame being encoded. (A time bound,
+    # "the last frame on disk at most 1 s before the kill", fails where the machine starved the
+    # daemon itself for seconds: seen under a 0.2-CPU quota.)
+    assert reported["ready"] and reported["run_frames"] >= 1
+    assert len(frames) >= reported["run_frames"], (len(frames), reported)
+    assert [r.index for r in frames] == list(range(len(frames)))
     assert any("manifest.json: missing" in s for s in check_bundle(bundle))
 
     r = _rover("bundle", "repair", str(bundle))
