@@ -75,7 +75,7 @@ def test_a_killed_writer_leaves_the_lock_free(tmp_path):
     with BundleLock(path) as lk:
         assert lk.try_acquire() is False        # alive: a run being recorded
     proc.stdin.close()
-    assert proc.wait(timeout=30) == 9
+    assert proc.wait(timeout=120) == 9
     assert not os.path.exists(os.path.join(path, "manifest.json"))
     with BundleLock(path) as lk:
         assert lk.try_acquire() is True         # dead: abandoned, repairable

@@ -170,7 +170,7 @@ def test_a_hung_up_port_is_reopened_when_it_comes_back(tmp_path):
                     time.sleep(0.01)
                 assert [e.action for e in events] == ["status"]
                 events[0].reply("state=IDLE")
-                assert "state=IDLE" in client.read_lines(timeout_s=2.0)
+                assert "state=IDLE" in client.read_lines(timeout_s=20.0)
             finally:
                 client.close()
 

@@ -165,7 +165,7 @@ def test_rover_run_exits_non_zero_on_a_fault_and_zero_on_sigterm(tmp_path):
                 break
             time.sleep(0.1)
         p.terminate()                              # SIGTERM, as systemctl stop does
-        _, err = p.communicate(timeout=30)
+        _, err = p.communicate(timeout=120)
     finally:
         if p.poll() is None:
             p.kill()

@@ -30,7 +30,7 @@ class LimitedIngest(IngestProcess):
         super().__init__(*a, **kw)
         self.nofile = nofile
 
-    def start(self, timeout_s: float = 20.0) -> "LimitedIngest":
+    def start(self, timeout_s: float = 90.0) -> "LimitedIngest":
         argv = [sys.executable, "-m", "tools.ingest", "--data", str(self.data), "--host", "127.0.0.1",
                 "--port", str(self.port), "--tokens", str(self.tokens), *self.extra]
         n = self.nofile

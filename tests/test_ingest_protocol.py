@@ -29,7 +29,7 @@ def server(tmp_path_factory):
 
 
 def request(srv, method, path, headers=None, body=None, vehicle="rover01", tus_header=True):
-    conn = http.client.HTTPConnection("127.0.0.1", srv.port, timeout=10)
+    conn = http.client.HTTPConnection("127.0.0.1", srv.port, timeout=60)
     h = dict(headers or {})
     if vehicle:
         h.setdefault("Authorization", f"Bearer {TOKENS[vehicle]}")

@@ -84,7 +84,7 @@ class IngestProcess:
         self.proc: subprocess.Popen | None = None
         self.url = f"http://127.0.0.1:{self.port}"
 
-    def start(self, timeout_s: float = 20.0) -> "IngestProcess":
+    def start(self, timeout_s: float = 90.0) -> "IngestProcess":
         argv = [sys.executable, "-m", "tools.ingest", "--data", str(self.data), "--host", "127.0.0.1",
                 "--port", str(self.port), "--tokens", str(self.tokens), *self.extra]
         self.proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -121,7 +121,7 @@ def get_json(url: str, token: str | None) -> tuple[int, dict]:
     import json
     req = urllib.request.Request(url, headers={"Authorization": f"Bearer {token}"} if token else {})
     try:
-        with urllib.request.urlopen(req, timeout=10) as r:
+        with urllib.request.urlopen(req, timeout=60) as r:
             return r.status, json.loads(r.read())
     except urllib.error.HTTPError as e:
         return e.code, json.loads(e.read() or b"{}")

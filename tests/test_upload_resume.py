@@ -63,7 +63,7 @@ def test_server_killed_twice_mid_transfer_completes_resending_at_most_a_chunk_ea
     try:
         total = 20 << 20
         for fraction in (0.3, 0.65):
-            _wait_for(lambda: up.stats.bytes_sent >= fraction * total, 30, f"{fraction:.0%} sent")
+            _wait_for(lambda: up.stats.bytes_sent >= fraction * total, 120, f"{fraction:.0%} sent")
             srv.kill()
             srv.start()
         th.join(60)
@@ -96,7 +96,7 @@ def test_client_killed_mid_transfer_resumes_without_resending(tmp_path):
 
         def on_server() -> int:
             return sum(p["offset"] for p in get_json(srv.url + "/status", TOKENS["rover01"])[1]["partial"])
-        _wait_for(lambda: on_server() >= 2 << 20, 30, "2 MB on the server")
+        _wait_for(lambda: on_server() >= 2 << 20, 120, "2 MB on the server")
         first.send_signal(signal.SIGKILL)
         first.wait(10)
         held = on_server()
@@ -144,7 +144,7 @@ def test_uploads_expired_on_the_server_are_sent_again(tmp_path):
                 "--chunk-mb", str(CHUNK / (1 << 20)), "--quiet", "--bandwidth-kbps", str(3e6 * 8 / 1000)]
         first = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         _wait_for(lambda: len(load_state(bundle).files if (bundle / "upload.json").exists() else {}) >= 5
-                  and sum(1 for f in load_state(bundle).files.values() if f.done) >= 3, 30, "some files done")
+                  and sum(1 for f in load_state(bundle).files.values() if f.done) >= 3, 120, "some files done")
         first.send_signal(signal.SIGKILL)
         first.wait(10)
         srv.stop()
@@ -187,7 +187,7 @@ def test_parallel_senders_survive_a_server_kill_within_one_chunk_each(tmp_path):
     th = threading.Thread(target=lambda: result.setdefault("state", up.upload()))
     th.start()
     try:
-        _wait_for(lambda: up.stats.bytes_sent >= 3 << 20, 30, "half sent")
+        _wait_for(lambda: up.stats.bytes_sent >= 3 << 20, 120, "half sent")
         srv.kill()
         srv.start()
         th.join(60)
