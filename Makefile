@@ -17,8 +17,10 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/rover drive --sim --distance 20 --out runs/
 
+# two workers, a test file per worker at a time (tests/conftest.py groups them): the suite is
+# partly waits on real devices and servers, which overlap; never more workers than the 2 cores
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2 --dist loadgroup
 
 # the benchmarks are separate commands, each with its figures and command in bench/RESULTS.md
 bench: $(STAMP)

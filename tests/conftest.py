@@ -32,3 +32,15 @@ def _root_logger_restored():
     yield
     root.handlers[:] = handlers
     root.setLevel(level)
+
+
+# `make test` runs the suite on two xdist workers with --dist loadgroup: each test file stays on
+# one worker (its module fixtures, a rendered road or a stitched bundle, are built once), and the
+# files that start Ray share one group, so two local Ray clusters never start side by side
+_RAY_FILES = {"test_fleet_engine.py", "test_fleet_ingest.py"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        name = item.path.name
+        item.add_marker(pytest.mark.xdist_group("ray" if name in _RAY_FILES else name))
