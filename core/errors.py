@@ -36,6 +36,14 @@ class CameraStallError(CameraError, TimeoutError):
     """No frame arrived within the configured stall time."""
 
 
+class SerialStallError(SerialLinkError, TimeoutError):
+    """A serial port took no byte for a whole write timeout: nobody reads the other end."""
+
+    def __init__(self, message: str, written: int = 0):
+        super().__init__(message)
+        self.written = written          # bytes that went out before the stall
+
+
 class MotorLinkLostError(SerialLinkError, TimeoutError):
     """The motor controller stopped acknowledging packets."""
 

@@ -27,9 +27,9 @@ import unicodedata
 from collections import deque
 
 from drivers.base import OperatorEvent, OperatorInput, drain
-from drivers.serial_write import PortStalled, write_all
+from drivers.serial_write import write_all
 from drivers.sim.pty import PtyPair
-from core.errors import HardwareError, SerialLinkError
+from core.errors import HardwareError, SerialLinkError, SerialStallError
 
 log = logging.getLogger(__name__)
 
@@ -103,7 +103,7 @@ class ConsoleInput(OperatorInput):
             try:
                 write_all(self._ser.fileno(), data, WRITE_TIMEOUT_S)
             except (self._serial_mod.SerialException, OSError) as e:
-                if isinstance(e, PortStalled):
+                if isinstance(e, SerialStallError):
                     # nobody reads: stop paying the write timeout on every message for a while
                     self.write_timeouts += 1
                     self._stalled_until = time.monotonic() + STALL_BACKOFF_S

@@ -11,17 +11,11 @@ import os
 import select
 import time
 
-
-class PortStalled(OSError):
-    """The port took no byte for the whole timeout (``written`` bytes went out before)."""
-
-    def __init__(self, message: str, written: int):
-        super().__init__(message)
-        self.written = written
+from core.errors import SerialStallError
 
 
 def write_all(fd: int, data: bytes, timeout_s: float) -> None:
-    """All of ``data`` to the non-blocking descriptor ``fd``, or PortStalled."""
+    """All of ``data`` to the non-blocking descriptor ``fd``, or SerialStallError."""
     view = memoryview(data)
     sent = 0
     deadline = time.monotonic() + timeout_s
@@ -37,4 +31,4 @@ def write_all(fd: int, data: bytes, timeout_s: float) -> None:
         left = deadline - time.monotonic()
         # readiness is read when select runs, so a late wake-up still sees a port that drained
         if left <= 0 or not select.select([], [fd], [], left)[1]:
-            raise PortStalled(f"write timeout: the port took no byte for {timeout_s:g} s", sent)
+            raise SerialStallError(f"write timeout: the port took no byte for {timeout_s:g} s", sent)

@@ -6,6 +6,7 @@ import threading
 import pytest
 
 import drivers.serial_write as sw
+from core.errors import SerialStallError
 from drivers.sim.pty import PtyPair
 
 
@@ -40,10 +41,10 @@ def test_a_port_nobody_reads_stalls_with_what_went_out():
     with PtyPair() as pty:
         fd = _slave(pty)
         try:
-            with pytest.raises(sw.PortStalled, match="took no byte for 0.05 s") as e:
+            with pytest.raises(SerialStallError, match="took no byte for 0.05 s") as e:
                 sw.write_all(fd, b"x" * (1 << 20), 0.05)
             assert 0 < e.value.written < 1 << 20                # the pty's buffer, no more
-            assert isinstance(e.value, OSError)
+            assert isinstance(e.value, TimeoutError) and isinstance(e.value, OSError)
         finally:
             os.close(fd)
 
