@@ -7,7 +7,8 @@ Crash safety without fsync per frame:
 - every log line goes out in one ``os.write`` on an O_APPEND descriptor: after
   ``kill -9`` the kernel still holds it, so at worst the frame being encoded is lost;
 - every ``sync_interval_s`` the logs and the frames folder are fsync'ed, which bounds
-  the loss on power failure to about that long;
+  the loss on power failure to about that long; on a thread of its own, so a slow card's
+  fsync never stalls capture, the watchdog or the motor heartbeat behind it;
 - every frame is hashed from its encoded bytes as it is written, so manifest.json,
   written last at close, reads back only the few logs, never the frames;
   ``rover bundle repair`` (or rover-upload) writes it for a bundle whose writer died;
@@ -25,6 +26,7 @@ import os
 import shutil
 import threading
 import time
+import weakref
 from pathlib import Path
 from typing import Any, Callable
 
@@ -104,6 +106,43 @@ def _call_ticking(fn: Callable[..., Any], args: tuple, tick: Callable[[], None] 
     return out["value"]
 
 
+class _PeriodicSync:
+    """``sync()`` every ``interval_s`` on its own thread until close(). Its first OSError ends it
+    and is kept for the writer to raise on its next write (a card that fails fsync is failing)."""
+
+    def __init__(self, sync: Callable[[], None], interval_s: float):
+        # a weak reference: a writer dropped without close() is collected, and this thread ends
+        self._sync, self._interval_s = weakref.WeakMethod(sync), float(interval_s)
+        self._stop = threading.Event()
+        self.error: OSError | None = None
+        self.syncs = 0
+        self._thread = threading.Thread(target=self._run, name="bundle-sync", daemon=True)
+        self._thread.start()
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._interval_s):
+            sync = self._sync()
+            if sync is None:
+                return
+            try:
+                sync()
+            except OSError as e:
+                self.error = e
+                return
+            finally:
+                del sync
+            self.syncs += 1
+
+    def close(self) -> None:
+        """Stops the thread; returns after a sync in progress has finished."""
+        self._stop.set()
+        self._thread.join()
+
+
 class BundleWriter:
     """Creates ``<out_dir>/<UTC start>_<vehicle>/`` and writes one run into it."""
 
@@ -123,8 +162,6 @@ class BundleWriter:
         self.vehicle_id = vehicle_id
         self.jpeg_quality = int(jpeg_quality)
         self._lock = threading.Lock()
-        self._sync_interval_ns = int(sync_interval_s * 1e9)
-        self._last_sync_ns = self.start_t_ns
         self.frame_count = 0
         self.frame_bytes = 0
         self.closed = False
@@ -140,6 +177,7 @@ class BundleWriter:
         self._events = _AppendLog(self.path / "events.jsonl", None)
         self._logs = (self._frames, self._speed, self._pose, self._events)
         self._dir_fd = os.open(self.path / "frames", os.O_RDONLY | os.O_DIRECTORY)
+        self._syncer = _PeriodicSync(self._sync_now, sync_interval_s)
 
     @staticmethod
     def _new_folder(out_dir: Path, vehicle_id: str) -> Path:
@@ -180,7 +218,6 @@ class BundleWriter:
             self._frames.write(f"{index},{frame.t_ns},{rel},{frame.seq},{frame.exposure_us:g},{frame.analogue_gain:g}\n")
             self.frame_count += 1
             self.frame_bytes += int(jpg.size)
-            self._maybe_sync()
             return rel
 
     def log_speed(self, odo: Odometry) -> None:
@@ -208,17 +245,25 @@ class BundleWriter:
             except OSError as e:
                 raise self._os_error(e, logf.path) from e
 
-    def _maybe_sync(self) -> None:
-        now = self._clock()
-        if now - self._last_sync_ns >= self._sync_interval_ns:
-            self._last_sync_ns = now
-            for lg in self._logs:
-                lg.sync()
-            os.fsync(self._dir_fd)
+    def _sync_now(self) -> None:
+        # on the sync thread, without the writers' lock: close() stops this thread before
+        # it closes the descriptors
+        for lg in self._logs:
+            lg.sync()
+        os.fsync(self._dir_fd)
+
+    @property
+    def syncs(self) -> int:
+        """Periodic fsyncs done so far."""
+        return self._syncer.syncs
 
     def _check_open(self) -> None:
         if self.closed:
             raise BundleError(f"{self.path}: bundle already closed")
+        if (e := self._syncer.error) is not None:
+            err = self._os_error(e, self.path)
+            raise (err if isinstance(err, DiskFullError) else
+                   BundleError(f"{self.path}: fsync failed: {e.strerror or e}")) from e
 
     @staticmethod
     def _os_error(e: OSError, path: Path) -> Exception:
@@ -254,8 +299,9 @@ class BundleWriter:
             if self.closed:
                 return self.manifest
             self.closed = True
+        self._syncer.close()
         stop_utc = utc_now()
-        errors = []
+        errors = [self._syncer.error] if self._syncer.error is not None else []
         for lg in self._logs:
             try:
                 lg.close()
