@@ -21,6 +21,12 @@ cv2.setNumThreads(int(_THREADS))
 import logging  # noqa: E402
 
 import pytest  # noqa: E402
+from hypothesis import HealthCheck, settings  # noqa: E402
+
+# properties are checked, not their speed: no per-example deadline and no too-slow health
+# check, which a starved CI box fails on time alone (examples and seeds as each test sets them)
+settings.register_profile("suite", deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile("suite")
 
 
 @pytest.fixture(autouse=True)
