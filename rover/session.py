@@ -261,16 +261,14 @@ class BundleWriter:
         if self.closed:
             raise BundleError(f"{self.path}: bundle already closed")
         if (e := self._syncer.error) is not None:
-            err = self._os_error(e, self.path)
-            raise (err if isinstance(err, DiskFullError) else
-                   BundleError(f"{self.path}: fsync failed: {e.strerror or e}")) from e
+            raise self._os_error(e, self.path, "fsync") from e
 
     @staticmethod
-    def _os_error(e: OSError, path: Path) -> Exception:
+    def _os_error(e: OSError, path: Path, what: str = "write") -> Exception:
         import errno
         if e.errno in (errno.ENOSPC, errno.EDQUOT):
             return DiskFullError(f"{path}: no space left on device")
-        return BundleError(f"{path}: write failed: {e.strerror or e}")
+        return BundleError(f"{path}: {what} failed: {e.strerror or e}")
 
     # ---- limits --------------------------------------------------------------
     @property

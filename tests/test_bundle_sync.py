@@ -5,25 +5,12 @@ import os
 import threading
 import time
 
-import numpy as np
 import pytest
 
 import rover.session as session_mod
 from core.errors import BundleError, DiskFullError
-from drivers.base import Frame
 from rover.bundle import check_bundle
-from rover.session import BundleWriter
-from vision.camera_model import CameraModel
-
-
-def _frame(i):
-    img = np.random.default_rng(i).integers(0, 255, (120, 160, 3), dtype=np.uint8)
-    return Frame(seq=i, t_ns=1_000_000_000 + i * 100_000_000, image=img, exposure_us=2000, analogue_gain=2.0)
-
-
-def _writer(tmp_path, sync_interval_s):
-    return BundleWriter(tmp_path / "runs", "rover01", CameraModel.default(160, 120), {"vehicle": {"id": "rover01"}},
-                        sync_interval_s=sync_interval_s)
+from test_bundle_writer import _frame, _writer
 
 
 def test_a_slow_fsync_does_not_hold_up_the_frames(tmp_path, monkeypatch):

@@ -4,15 +4,14 @@ import os
 import random
 import re
 import signal
-import socket
 import subprocess
 import sys
-import threading
 import time
 
 import pytest
 import yaml
 
+from daemon_support import NotifySocket
 from rover.bundle import BundleReader, check_bundle
 
 
@@ -27,6 +26,13 @@ def _config(tmp_path, out):
     return p
 
 
+def _reported_frames(ns: NotifySocket) -> int:
+    """The most frames the daemon's STATUS lines said it had recorded (run_frames)."""
+    counts = [int(m.group(1)) for msg in list(ns.messages)
+              if (m := re.search(r"\brun_frames=(\d+)", msg.get("STATUS", "")))]
+    return max(counts, default=0)
+
+
 def _rover(*args):
     return subprocess.run([sys.executable, "-m", "rover.cli", *args], capture_output=True, text=True, timeout=120)
 
@@ -35,32 +41,14 @@ def _rover(*args):
 def test_kill_9_mid_run_loses_at_most_the_frame_in_flight_and_repair_makes_it_sound(tmp_path, seed):
     out = tmp_path / "runs"
     cfg = _config(tmp_path, out)
-    sock_path = str(tmp_path / "notify.sock")
-    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    srv.bind(sock_path)
-    srv.settimeout(0.05)
-    reported = {"ready": False, "run_frames": 0}        # what the daemon said it had recorded
-    stop = threading.Event()
-
-    def listen():                   # as systemd does: read every datagram (the kernel queues ~10)
-        while not stop.is_set():
-            try:
-                msg = srv.recv(65536).decode()
-            except (socket.timeout, BlockingIOError):
-                continue
-            reported["ready"] |= "READY=1" in msg
-            m = re.search(r"\brun_frames=(\d+)", msg)
-            if m:
-                reported["run_frames"] = max(reported["run_frames"], int(m.group(1)))
-    listener = threading.Thread(target=listen, daemon=True)
-    listener.start()
-    env = dict(os.environ, NOTIFY_SOCKET=sock_path)
+    ns = NotifySocket(tmp_path)                     # reads every datagram, as systemd does
+    env = dict(os.environ, NOTIFY_SOCKET=ns.path)
     p = subprocess.Popen([sys.executable, "-m", "rover.cli", "run", "--config", str(cfg)],
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     try:
         # a random moment of the run: from its first recorded frames to a few seconds in
         deadline = time.monotonic() + 120
-        while reported["run_frames"] < 1 and p.poll() is None and time.monotonic() < deadline:
+        while _reported_frames(ns) < 1 and p.poll() is None and time.monotonic() < deadline:
             time.sleep(0.02)
         time.sleep(random.Random(seed).uniform(0.0, 3.0))
         os.kill(p.pid, signal.SIGKILL)
@@ -69,9 +57,9 @@ def test_kill_9_mid_run_loses_at_most_the_frame_in_flight_and_repair_makes_it_so
         if p.poll() is None:
             p.kill()
         p.stderr.close()
-        stop.set()
-        listener.join(5)
-        srv.close()
+        ns.close()
+    ready = any(m.get("READY") == "1" for m in ns.messages)
+    reported = _reported_frames(ns)                 # what the daemon said it had recorded
     assert p.returncode == -signal.SIGKILL
     (bundle,) = out.iterdir()
 
@@ -87,8 +75,8 @@ def test_kill_9_mid_run_loses_at_most_the_frame_in_flight_and_repair_makes_it_so
     # frames.csv line) is on disk: the kill lost at most the frame being encoded. (A time bound,
     # "the last frame on disk at most 1 s before the kill", fails where the machine starved the
     # daemon itself for seconds: seen under a 0.2-CPU quota.)
-    assert reported["ready"] and reported["run_frames"] >= 1
-    assert len(frames) >= reported["run_frames"], (len(frames), reported)
+    assert ready and reported >= 1
+    assert len(frames) >= reported, (len(frames), reported)
     assert [r.index for r in frames] == list(range(len(frames)))
     assert any("manifest.json: missing" in s for s in check_bundle(bundle))
 

@@ -173,7 +173,8 @@ def _drive(bundle, out, **stitch):
 
 
 def _observe(k, st, pl, before, new_kf, track_calls):
-    """What the drive tests below look at, taken from the stitcher after frame k."""
+    """What the drive tests below look at, taken from the stitcher after frame k; ``track_calls``
+    (pairs per register.track call) is emptied into this frame's record."""
     ref = st._ref
     last = st.chain.frames[-1] if st.chain.frames else None
     reg = st.last_registration
@@ -186,7 +187,13 @@ def _observe(k, st, pl, before, new_kf, track_calls):
         ref_gray=None if ref is None or ref.gray is None else ref.gray.shape,
         bev_shape=(st.rect.height, st.rect.width), min_inliers=st.cfg.min_inliers,
         links=[] if last is None else [(j, len(src)) for j, src, *_ in last.links],
-        track_calls=list(track_calls))
+        tracked=_take(track_calls))
+
+
+def _take(items: list) -> list:
+    out = list(items)
+    items.clear()
+    return out
 
 
 class Drives:
@@ -305,20 +312,18 @@ def test_keyframe_links_are_tracked_and_keep_the_track(drives, vibrating):
     and the camera track holds its lateral place."""
     import vision.stitch as stitch_mod
     obs, out = drives("default")
-    fine = seen = 0
+    fine = 0
     for o in obs:
         if o["new_kf"] and o["rung"] == "keyframe":
             fine += 1
             assert o["ref_gray"] == o["bev_shape"]
-        calls = o["track_calls"]
-        if len(calls) > seen:                         # this frame's link was tracked: the adjustment has its pairs
-            assert o["links"][0][1] == min(calls[-1], stitch_mod.TRACK_LINK_POINTS)
-            seen = len(calls)
-    calls = obs[-1]["track_calls"]
+        if o["tracked"]:                              # this frame's link was tracked: the adjustment has its pairs
+            assert o["links"][0][1] == min(o["tracked"][-1], stitch_mod.TRACK_LINK_POINTS)
+    calls = [n for o in obs for n in o["tracked"]]
     assert fine >= 5 and len(calls) >= fine - 1
     assert min(calls) >= 300                          # textured road: many more pairs than keypoint inliers
     off, _ = drives("untracked_cross")
-    assert all(o["ref_gray"] is None for o in off) and not off[-1]["track_calls"]
+    assert all(o["ref_gray"] is None for o in off) and not any(o["tracked"] for o in off)
     traj = np.loadtxt(out / "strip" / "trajectory.csv", delimiter=",", skiprows=1, ndmin=2)
     truth = _truth(vibrating)
     err = traj[:, 2:4] - np.array([truth[int(t)] for t in traj[:, 1]])
