@@ -202,7 +202,8 @@ class Drives:
 
     CONFIGS = {
         "default": {},                                                  # mount solve, fine + tracked link, gate 3
-        "gate8": {"chain_min_frames_per_keyframe": 8.0},                # gate above the 6 frames per keyframe
+        "gate8": {"chain_min_frames_per_keyframe": 8.0,                 # gates above the 6 frames per keyframe
+                  "mount_min_frames_per_keyframe": 8.0},
         "untracked_cross": {"keyframe_link_track_px": 0, "cross_links": 2},
     }
 

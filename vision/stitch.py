@@ -123,7 +123,8 @@ class Stitcher:
         self._footprint_m = self.rect.footprint.x_far_m - self.rect.footprint.x_near_m
         self._keyframe_travel_m = self._footprint_m * (1.0 - KEYFRAME_MIN_OVERLAP)
         self._dense_params = DenseParams(scale=dense_scale, max_disagreement_px=WIDE_SEARCH * cfg.max_disagreement_mm * px_per_mm)
-        self._weak_params = DenseParams(scale=dense_scale, max_disagreement_px=cfg.max_disagreement_mm * px_per_mm)
+        self._weak_params = DenseParams(scale=dense_scale, max_disagreement_px=cfg.max_disagreement_mm * px_per_mm,
+                                        keystone=cfg.mount_solve and cfg.dense_link_mount)
         self._weak_travel_m = self._footprint_m * WEAK_KEYFRAME_TRAVEL
         self.rungs = {k: 0 for k in ("first",) + RUNGS + ("skipped",)}
         self.last_registration = None
@@ -247,8 +248,9 @@ class Stitcher:
                     moved = float(np.linalg.norm(apply_h(T, np.array([self.centre_px])) - np.array([self.centre_px])))
                     self._odo_k = float(np.clip(0.9 * self._odo_k + 0.1 * moved / d_odo, 0.9, 1.1))
         step = max(0.0, (odo_m - self._odo_prev) * self._odo_k) if self._odo_prev is not None else 0.0
-        gate = self._frames_per_keyframe_ok(step)       # the mount solve and fine link apply at this motion
-        solve = self.cfg.mount_solve and gate
+        per_kf = self._frames_per_keyframe(step)
+        gate = per_kf >= self.cfg.chain_min_frames_per_keyframe       # the fine link applies at this motion
+        solve = self.cfg.mount_solve and per_kf >= self.cfg.mount_min_frames_per_keyframe
         kf = self._ref
         travelled = abs(odo_m - kf.odo_m) * self._odo_k
         if placed is not None:
@@ -278,7 +280,7 @@ class Stitcher:
                             src, dst, refined = s2, d2, True
             # keypoint pairs: the rigid motion with this frame's mount pitch and height (or with
             # the mount held, against an older frame whose mount was solved)
-            if rung != "dense" and (solve or r.pitch_rad or r.height_m):
+            if (rung != "dense" or (solve and self._weak_params.keystone)) and (solve or r.pitch_rad or r.height_m):
                 lf = fit_link(self.mount, src, dst, T, r.pitch_rad, r.height_m, self.mount_prior, free=solve)
                 T, pitch, height = lf.rigid, lf.pitch_rad, lf.height_m
             elif refined:
@@ -343,17 +345,15 @@ class Stitcher:
                 continue
             win.links.append(self.chain.link(f.index, reg.src, reg.dst, LINK_POINTS, 1.0))
 
-    def _frames_per_keyframe_ok(self, step_m: float) -> bool:
-        """Whether the measured motion leaves at least chain_min_frames_per_keyframe frames per
-        keyframe, so that the mount solve and the fine keyframe link apply (with fewer, each
-        frame's pitch is held by too few links: bench/RESULTS.md, Stitching)."""
+    def _frames_per_keyframe(self, step_m: float) -> float:
+        """Frames per keyframe at the measured motion (the median of the recent steps; inf standing
+        still). The fine link and the mount solve each apply only above their own floor: with too few
+        frames, each frame's pitch or a keyframe's fine pairs are held by too few links
+        (bench/RESULTS.md, Stitching)."""
         self._steps.append(step_m)
-        need = self.cfg.chain_min_frames_per_keyframe
-        if need <= 0:
-            return True
         per_frame = float(np.median(self._steps))
         spacing = min(self.cfg.keyframe_m, self._keyframe_travel_m)
-        return per_frame <= 0.0 or spacing / per_frame >= need
+        return math.inf if per_frame <= 0.0 else spacing / per_frame
 
     def _dense_link(self, feats: Features, kf: _Ref, predicted: np.ndarray):
         """The dense matcher's motion new -> keyframe near ``predicted`` (the keypoint link), or None."""

@@ -8,7 +8,9 @@ is warped into the older one with the odometry prediction, phase correlation (Op
 ``phaseCorrelate``, Hanning window) finds the remaining shift, and ECC
 (``findTransformECC``, Euclidean motion, on the overlap only) refines shift and rotation.
 The result is accepted only if the ECC correlation is high enough and the motion stays
-within ``max_disagreement_px`` of the prediction.
+within ``max_disagreement_px`` of the prediction. With ``keystone``, a homography ECC seeded
+by the rigid result gives the link's pairs, so that they keep the two frames' pitch and height
+difference for the mount solve (the rigid motion stays the one that was checked).
 """
 from __future__ import annotations
 
@@ -16,6 +18,10 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+
+KEYSTONE_POINTS = 150                 # pairs of a keystone link (40: the fitted pitch 30 % high on a test pair)
+KEYSTONE_MAX_PX = 8.0                 # a homography further than this from the rigid motion (full-res px) is not used
 
 
 @dataclass(frozen=True)
@@ -28,6 +34,7 @@ class DenseParams:
     ecc_iterations: int = 40
     link_points: int = 40             # grid points handed to the bundle adjustment
     min_isotropy: float = 0.15        # weaker / stronger gradient direction of the overlap (aperture)
+    keystone: bool = False            # the link's pairs from a homography ECC seeded by the rigid one (below)
 
 
 @dataclass
@@ -104,9 +111,36 @@ def register_dense(new_small: np.ndarray, old_small: np.ndarray, predicted: np.n
         return DenseResult(False, f"dense match disagrees with odometry ({gap:.0f} px, {rot:.1f} deg)", None, float(cc))
     # correspondences over the overlap for the bundle adjustment
     yy, xx = np.nonzero(valid[::4, ::4])
-    pick = np.linspace(0, len(xx) - 1, min(len(xx), p.link_points)).astype(int)
+    # the mount fit needs the keystone seen over the whole overlap: more points than the adjustment takes
+    n = max(p.link_points, KEYSTONE_POINTS) if p.keystone else p.link_points
+    pick = np.linspace(0, len(xx) - 1, min(len(xx), n)).astype(int)
     old_pts = np.stack([xx[pick] * 4, yy[pick] * 4, np.ones(len(pick))], 1).astype(np.float64)
     old_full = (old_pts @ np.linalg.inv(S).T)[:, :2]
-    inv = np.linalg.inv(rigid)
-    src = old_full @ inv[:2, :2].T + inv[:2, 2]
+    motion = rigid
+    if p.keystone:
+        # a rigid motion has no room for the two frames' pitch and height difference (a keystone
+        # and a stretch of the BEV), so it shows up as a shift of a few mm along the track; the
+        # homography keeps it in the pairs, where the mount fit (vision.mount) can take it out
+        H = _homography(old_small, new_small, Ws, valid, crit, S, rigid)
+        motion = rigid if H is None else H
+    inv = np.linalg.inv(motion)
+    q = np.hstack([old_full, np.ones((len(old_full), 1))]) @ inv.T
+    src = q[:, :2] / q[:, 2:3]
     return DenseResult(True, "", rigid, float(cc), src, old_full)
+
+
+def _homography(old_small, new_small, Ws, valid, crit, S, rigid) -> np.ndarray | None:
+    """The full-res homography new -> old from ECC seeded by the Euclidean warp ``Ws``, or None when it
+    does not converge or strays from the rigid motion by more than a few px over the overlap."""
+    try:
+        _, Wh = cv2.findTransformECC(old_small, new_small, Ws.astype(np.float32), cv2.MOTION_HOMOGRAPHY, crit, valid, 3)
+    except cv2.error:
+        return None
+    Hs = np.linalg.inv(Wh.astype(np.float64))
+    H = np.linalg.inv(S) @ Hs @ S
+    H /= H[2, 2]
+    h, w = old_small.shape
+    corners = np.array([[0, 0, 1], [w, 0, 1], [0, h, 1], [w, h, 1.0]]) @ np.linalg.inv(S).T
+    a, b = corners @ np.linalg.inv(H).T, corners @ np.linalg.inv(rigid).T
+    gap = np.abs(a[:, :2] / a[:, 2:3] - b[:, :2]).max()
+    return H if gap <= KEYSTONE_MAX_PX else None
