@@ -4,6 +4,7 @@ import csv
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -13,6 +14,7 @@ from vision.camera_model import CameraModel
 from vision.mount import MountModel, MountPrior, fit_link
 from vision.rectify import Rectifier
 from vision.register import apply_h, fit_rigid
+from vision.weak_texture import DenseParams, reduce, register_dense
 
 
 @pytest.fixture(scope="module")
@@ -205,6 +207,8 @@ class Drives:
         "gate8": {"chain_min_frames_per_keyframe": 8.0,                 # gates above the 6 frames per keyframe
                   "mount_min_frames_per_keyframe": 8.0},
         "untracked_cross": {"keyframe_link_track_px": 0, "cross_links": 2},
+        "mount_only": {"chain_min_frames_per_keyframe": 8.0,            # the fine link gated off, the mount
+                       "mount_min_frames_per_keyframe": 0.0},           # solved at any motion
     }
 
     def __init__(self, bundle: Path, root: Path):
@@ -267,6 +271,41 @@ def test_mount_solve_is_gated_by_frames_per_keyframe(drives):
     assert np.abs(held_pitch[1:8]).max() > 1e-4            # speeding up: many frames per keyframe
     assert not held_pitch[30:].any()                       # at 0.5 m/s: held
     assert (np.abs(solved_pitch[30:]) > 1e-4).mean() > 0.5
+
+
+def test_the_mount_solve_has_a_gate_of_its_own(drives):
+    """mount_min_frames_per_keyframe 0 solves the mounts all the way while the fine link's gate (8)
+    keeps the fine link off at 0.5 m/s."""
+    obs = drives("mount_only")[0]
+    pitch = np.array([o["pitch"] for o in obs])
+    assert (np.abs(pitch[30:]) > 1e-4).mean() > 0.5
+    assert not [o for o in obs if o["k"] >= 30 and o["new_kf"] and o["ref_fine"] is not None]
+
+
+def test_a_dense_link_keeps_the_keystone_for_the_mount_fit(model):
+    """The dense matcher's rigid motion cannot hold a pitch difference between the frames, which
+    then lands the new frame millimetres off along the track; its keystone pairs (a homography
+    ECC) let the mount fit take the pitch out."""
+    rect = model.rect
+    rng = np.random.default_rng(1)
+    tex = cv2.GaussianBlur(rng.normal(128, 40, (rect.height, rect.width + 400)).astype(np.float32), (0, 0), 3)
+    tex = np.clip((tex - 128) * 3 + 128, 0, 255).astype(np.uint8)
+    old = tex[:, :rect.width].copy()
+    pitch = math.radians(0.3)
+    pose = pose_to_matrix(np.array([2e-4, 120.0, 1.0]))
+    new = cv2.warpPerspective(tex, pose @ model.correction(pitch, 0.0), (rect.width, rect.height),
+                              flags=cv2.WARP_INVERSE_MAP | cv2.INTER_LINEAR)
+    o = rect.origin_bev[None, :2]
+    centre = (float(rect.width / 2), float(rect.height / 2))
+    fits = {}
+    for keystone in (False, True):
+        p = DenseParams(keystone=keystone)
+        d = register_dense(reduce(new, p.scale), reduce(old, p.scale), pose, centre, p)
+        assert d.ok, d.reason
+        f = fit_link(model, d.src, d.dst, d.rigid, 0.0, 0.0, free=True)
+        fits[keystone] = (f.pitch_rad, float(np.linalg.norm(apply_h(f.rigid, o) - apply_h(pose, o))))
+    assert abs(fits[False][0]) < 1e-4 and fits[False][1] > 3.0           # rigid pairs: no pitch, the nadir 4 px off
+    assert fits[True][0] == pytest.approx(pitch, rel=0.25) and fits[True][1] < 1.0
 
 
 def test_a_new_keyframe_is_also_linked_to_the_frames_between(drives):
