@@ -302,7 +302,8 @@ def test_a_dense_link_keeps_the_keystone_for_the_mount_fit(model):
         p = DenseParams(keystone=keystone)
         d = register_dense(reduce(new, p.scale), reduce(old, p.scale), pose, centre, p)
         assert d.ok, d.reason
-        f = fit_link(model, d.src, d.dst, d.rigid, 0.0, 0.0, free=True)
+        assert (d.src_keystone is not None) == keystone
+        f = fit_link(model, d.src_keystone if keystone else d.src, d.dst, d.rigid, 0.0, 0.0, free=True)
         fits[keystone] = (f.pitch_rad, float(np.linalg.norm(apply_h(f.rigid, o) - apply_h(pose, o))))
     assert abs(fits[False][0]) < 1e-4 and fits[False][1] > 3.0           # rigid pairs: no pitch, the nadir 4 px off
     assert fits[True][0] == pytest.approx(pitch, rel=0.25) and fits[True][1] < 1.0

@@ -257,7 +257,8 @@ class Stitcher:
             # few keypoint inliers: the overlap is getting thin, move on; a frame the lighting-robust
             # or dense rung had to place is a poor reference: the good keyframe stays while in view
             weak = rung in ("keyframe", "previous") and inliers < 3 * self.cfg.min_inliers
-            weak_dense = False
+            weak_dense = keystone = False
+            d = None
             if weak and travelled <= self._weak_travel_m:
                 # weak texture: promoting every such frame made 0.05 m links of 1-2 mrad each;
                 # link it densely to the keyframe and move the keyframe on only when that runs out
@@ -269,6 +270,10 @@ class Stitcher:
                     weak, weak_dense = travelled + step > self._weak_travel_m, True
             promote = (travelled >= self.cfg.keyframe_m or travelled + step > self._keyframe_travel_m or weak
                        or self._overlap(kf, odo_m) < MIN_REGISTER_OVERLAP)
+            if weak_dense and solve and not promote and d.src_keystone is not None:
+                # a leaf's mount from its keystone pairs (stitch.dense_link_mount): its own placement
+                # only; a keyframe keeps the rigid pairs, whose rotation the chain's heading rests on
+                src, keystone = d.src_keystone, True
             if promote and not weak_dense and r.fine is not None and (fine := self._fine(gray, gate)) is not None:
                 fr = self.fine.register(fine, r.fine, T, self.centre_px)
                 if fr.ok:
@@ -280,7 +285,7 @@ class Stitcher:
                             src, dst, refined = s2, d2, True
             # keypoint pairs: the rigid motion with this frame's mount pitch and height (or with
             # the mount held, against an older frame whose mount was solved)
-            if (rung != "dense" or (solve and self._weak_params.keystone)) and (solve or r.pitch_rad or r.height_m):
+            if (rung != "dense" or keystone) and (solve or r.pitch_rad or r.height_m):
                 lf = fit_link(self.mount, src, dst, T, r.pitch_rad, r.height_m, self.mount_prior, free=solve)
                 T, pitch, height = lf.rigid, lf.pitch_rad, lf.height_m
             elif refined:

@@ -10,7 +10,7 @@ is warped into the older one with the odometry prediction, phase correlation (Op
 The result is accepted only if the ECC correlation is high enough and the motion stays
 within ``max_disagreement_px`` of the prediction. With ``keystone``, a homography ECC seeded
 by the rigid result gives the link's pairs, so that they keep the two frames' pitch and height
-difference for the mount solve (the rigid motion stays the one that was checked).
+difference for the mount solve (``src_keystone``; the rigid motion and its pairs stay the ones checked).
 """
 from __future__ import annotations
 
@@ -45,6 +45,7 @@ class DenseResult:
     correlation: float = 0.0
     src: np.ndarray | None = None     # grid points in the new frame (full res) ...
     dst: np.ndarray | None = None     # ... and where the motion puts them in the older one
+    src_keystone: np.ndarray | None = None   # with ``keystone``: the same points of dst through the homography
 
 
 def reduce(normalised: np.ndarray, fx: float) -> np.ndarray:
@@ -116,17 +117,21 @@ def register_dense(new_small: np.ndarray, old_small: np.ndarray, predicted: np.n
     pick = np.linspace(0, len(xx) - 1, min(len(xx), n)).astype(int)
     old_pts = np.stack([xx[pick] * 4, yy[pick] * 4, np.ones(len(pick))], 1).astype(np.float64)
     old_full = (old_pts @ np.linalg.inv(S).T)[:, :2]
-    motion = rigid
+    src = _through(np.linalg.inv(rigid), old_full)
+    src_keystone = None
     if p.keystone:
         # a rigid motion has no room for the two frames' pitch and height difference (a keystone
         # and a stretch of the BEV), so it shows up as a shift of a few mm along the track; the
         # homography keeps it in the pairs, where the mount fit (vision.mount) can take it out
         H = _homography(old_small, new_small, Ws, valid, crit, S, rigid)
-        motion = rigid if H is None else H
-    inv = np.linalg.inv(motion)
-    q = np.hstack([old_full, np.ones((len(old_full), 1))]) @ inv.T
-    src = q[:, :2] / q[:, 2:3]
-    return DenseResult(True, "", rigid, float(cc), src, old_full)
+        if H is not None:
+            src_keystone = _through(np.linalg.inv(H), old_full)
+    return DenseResult(True, "", rigid, float(cc), src, old_full, src_keystone)
+
+
+def _through(M: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    q = np.hstack([pts, np.ones((len(pts), 1))]) @ M.T
+    return q[:, :2] / q[:, 2:3]
 
 
 def _homography(old_small, new_small, Ws, valid, crit, S, rigid) -> np.ndarray | None:
