@@ -270,10 +270,8 @@ class Stitcher:
                     weak, weak_dense = travelled + step > self._weak_travel_m, True
             promote = (travelled >= self.cfg.keyframe_m or travelled + step > self._keyframe_travel_m or weak
                        or self._overlap(kf, odo_m) < MIN_REGISTER_OVERLAP)
-            if weak_dense and solve and not promote and d.src_keystone is not None:
-                # a leaf's mount from its keystone pairs (stitch.dense_link_mount): its own placement
-                # only; a keyframe keeps the rigid pairs, whose rotation the chain's heading rests on
-                src, keystone = d.src_keystone, True
+            if weak_dense and solve and d.src_keystone is not None:
+                src, keystone = d.src_keystone, True        # the mount from its keystone (dense_link_mount)
             if promote and not weak_dense and r.fine is not None and (fine := self._fine(gray, gate)) is not None:
                 fr = self.fine.register(fine, r.fine, T, self.centre_px)
                 if fr.ok:

@@ -14,6 +14,7 @@ difference for the mount solve (``src_keystone``; the rigid motion and its pairs
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -125,8 +126,20 @@ def register_dense(new_small: np.ndarray, old_small: np.ndarray, predicted: np.n
         # homography keeps it in the pairs, where the mount fit (vision.mount) can take it out
         H = _homography(old_small, new_small, Ws, valid, crit, S, rigid)
         if H is not None:
-            src_keystone = _through(np.linalg.inv(H), old_full)
+            src_keystone = _rotation_of(rigid, _through(np.linalg.inv(H), old_full), src)
     return DenseResult(True, "", rigid, float(cc), src, old_full, src_keystone)
+
+
+def _rotation_of(rigid: np.ndarray, src_h: np.ndarray, src_r: np.ndarray) -> np.ndarray:
+    """``src_h`` (the homography's points) turned about their centroid so that, as pairs with the
+    same older points, they carry the rotation of ``src_r`` (the Euclidean match): the keystone of
+    the homography, the rotation of the 3-parameter fit (on weak texture the homography's rotation
+    was the noisier: the chain's heading drifted)."""
+    ch, cr = src_h.mean(0), src_r.mean(0)
+    a, b = src_h - ch, src_r - cr
+    dtheta = math.atan2(float((a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum()), float((a * b).sum()))
+    c, s = math.cos(dtheta), math.sin(dtheta)
+    return ch + a @ np.array([[c, s], [-s, c]])
 
 
 def _through(M: np.ndarray, pts: np.ndarray) -> np.ndarray:
