@@ -305,6 +305,8 @@ def test_a_dense_link_keeps_the_keystone_for_the_mount_fit(model):
         assert (d.src_keystone is not None) == keystone
         f = fit_link(model, d.src_keystone if keystone else d.src, d.dst, d.rigid, 0.0, 0.0, free=True)
         fits[keystone] = (f.pitch_rad, float(np.linalg.norm(apply_h(f.rigid, o) - apply_h(pose, o))))
+        # the keystone pairs carry the Euclidean match's rotation (the homography's is the noisier)
+        assert fit_rigid(d.src_keystone if keystone else d.src, d.dst)[1, 0] == pytest.approx(d.rigid[1, 0], abs=2e-5)
     assert abs(fits[False][0]) < 1e-4 and fits[False][1] > 3.0           # rigid pairs: no pitch, the nadir 4 px off
     assert fits[True][0] == pytest.approx(pitch, rel=0.25) and fits[True][1] < 1.0
 
