@@ -277,10 +277,13 @@ class Stitcher:
                 if fr.ok:
                     T, inliers, src, dst = fr.rigid, fr.inliers, fr.src, fr.dst
                     fine_link = True
-                    if self.cfg.keyframe_link_track_px and r.gray is not None:
-                        s2, d2 = track(gray, r.gray, T, self.cfg.keyframe_link_track_px)
-                        if len(s2) >= self.cfg.min_inliers:
-                            src, dst, refined = s2, d2, True
+            if promote and not weak_dense and r.gray is not None and (fine_link or (not gate and self.cfg.keyframe_link_track_ungated)):
+                # the tracked link, seeded by the fine link, or below the fine link's gate
+                # (keyframe_link_track_ungated) by the keyframe match itself: corners tracked
+                # by patch alignment converge from a pixel or two
+                s2, d2 = track(gray, r.gray, T, self.cfg.keyframe_link_track_px)
+                if len(s2) >= self.cfg.min_inliers:
+                    src, dst, refined = s2, d2, True
             # keypoint pairs: the rigid motion with this frame's mount pitch and height (or with
             # the mount held, against an older frame whose mount was solved)
             if (rung != "dense" or keystone) and (solve or r.pitch_rad or r.height_m):
@@ -372,8 +375,11 @@ class Stitcher:
         return self.fine.detect(gray) if gray is not None and self.cfg.fine_keyframe_link and gate else None
 
     def _keep_gray(self, gray: np.ndarray | None, gate: bool) -> np.ndarray | None:
-        """A keyframe's BEV, kept only while its keyframe link is to be tracked (keyframe_link_track_px)."""
-        return gray if self.cfg.keyframe_link_track_px and self.cfg.fine_keyframe_link and gate else None
+        """A keyframe's BEV, kept only while its keyframe link is to be tracked (keyframe_link_track_px):
+        after the fine link while ``gate`` holds, or below the gate with keyframe_link_track_ungated."""
+        if not self.cfg.keyframe_link_track_px:
+            return None
+        return gray if (self.cfg.fine_keyframe_link and gate) or (self.cfg.keyframe_link_track_ungated and not gate) else None
 
     def _paint(self, pl: Placement, bev: np.ndarray) -> None:
         c0, c1 = self.paint_cols
