@@ -207,6 +207,8 @@ class Drives:
         "gate8": {"chain_min_frames_per_keyframe": 8.0,                 # gates above the 6 frames per keyframe
                   "mount_min_frames_per_keyframe": 8.0},
         "untracked_cross": {"keyframe_link_track_px": 0, "cross_links": 2},
+        "track_ungated": {"chain_min_frames_per_keyframe": 8.0,         # the fine link gated off, the link
+                          "keyframe_link_track_ungated": True},         # still tracked
         "mount_only": {"chain_min_frames_per_keyframe": 8.0,            # the fine link gated off, the mount
                        "mount_min_frames_per_keyframe": 0.0},           # solved at any motion
     }
@@ -280,6 +282,19 @@ def test_the_mount_solve_has_a_gate_of_its_own(drives):
     pitch = np.array([o["pitch"] for o in obs])
     assert (np.abs(pitch[30:]) > 1e-4).mean() > 0.5
     assert not [o for o in obs if o["k"] >= 30 and o["new_kf"] and o["ref_fine"] is not None]
+
+
+def test_below_the_fine_links_gate_the_keyframe_link_can_still_be_tracked(drives):
+    """keyframe_link_track_ungated: with the fine link gated off (8 frames per keyframe needed, 6 at
+    0.5 m/s) each keyframe keeps its BEV and the next keyframe's link is tracked from the keyframe
+    match; without it, nothing is tracked there."""
+    obs = [o for o in drives("track_ungated")[0] if o["k"] >= 30]
+    kfs = [o for o in obs if o["new_kf"] and o["rung"] == "keyframe"]
+    assert len(kfs) >= 5 and all(o["ref_fine"] is None and o["ref_gray"] == o["bev_shape"] for o in kfs)
+    calls = [n for o in obs for n in o["tracked"]]
+    assert len(calls) >= len(kfs) - 1 and min(calls) >= 300
+    gated = [o for o in drives("gate8")[0] if o["k"] >= 30]
+    assert not any(o["tracked"] for o in gated) and all(o["ref_gray"] is None for o in gated)
 
 
 def test_a_dense_link_keeps_the_keystone_for_the_mount_fit(model):
