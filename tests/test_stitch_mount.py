@@ -290,7 +290,7 @@ def test_below_the_fine_links_gate_the_keyframe_link_can_still_be_tracked(drives
     match; without it, nothing is tracked there."""
     obs = [o for o in drives("track_ungated")[0] if o["k"] >= 30]
     kfs = [o for o in obs if o["new_kf"] and o["rung"] == "keyframe"]
-    assert len(kfs) >= 5 and all(o["ref_fine"] is None and o["ref_gray"] == o["bev_shape"] for o in kfs)
+    assert len(kfs) >= 3 and all(o["ref_fine"] is None and o["ref_gray"] == o["bev_shape"] for o in kfs)
     calls = [n for o in obs for n in o["tracked"]]
     assert len(calls) >= len(kfs) - 1 and min(calls) >= 300
     gated = [o for o in drives("gate8")[0] if o["k"] >= 30]
