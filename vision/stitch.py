@@ -277,16 +277,19 @@ class Stitcher:
                 if fr.ok:
                     T, inliers, src, dst = fr.rigid, fr.inliers, fr.src, fr.dst
                     fine_link = True
-            if promote and not weak_dense and r.gray is not None and (fine_link or (not gate and self.cfg.keyframe_link_track_ungated)):
+            dense_track = weak_dense and promote and self.cfg.dense_keyframe_track
+            if promote and r.gray is not None and (dense_track or (not weak_dense and (
+                    fine_link or (not gate and self.cfg.keyframe_link_track_ungated)))):
                 # the tracked link, seeded by the fine link, or below the fine link's gate
-                # (keyframe_link_track_ungated) by the keyframe match itself: corners tracked
-                # by patch alignment converge from a pixel or two
+                # (keyframe_link_track_ungated) by the keyframe match itself, or for a dense-linked new
+                # keyframe (dense_keyframe_track) by the dense match: corners tracked by patch alignment
+                # converge from a pixel or two, and as real pairs they carry the frame's mount
                 s2, d2 = track(gray, r.gray, T, self.cfg.keyframe_link_track_px)
                 if len(s2) >= self.cfg.min_inliers:
                     src, dst, refined = s2, d2, True
             # keypoint pairs: the rigid motion with this frame's mount pitch and height (or with
             # the mount held, against an older frame whose mount was solved)
-            if (rung != "dense" or keystone) and (solve or r.pitch_rad or r.height_m):
+            if (rung != "dense" or keystone or (dense_track and refined)) and (solve or r.pitch_rad or r.height_m):
                 lf = fit_link(self.mount, src, dst, T, r.pitch_rad, r.height_m, self.mount_prior, free=solve)
                 T, pitch, height = lf.rigid, lf.pitch_rad, lf.height_m
             elif refined:
