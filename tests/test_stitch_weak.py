@@ -56,3 +56,46 @@ def test_weak_texture_heading_stays_within_a_milliradian(smooth_bundle):
     # every frame a keyframe: median 5.2 mrad, the last ten 7.2 mrad; dense links: 0.56 and 0.5
     assert np.median(np.abs(err)) < 1.5e-3, np.round(1e3 * err, 2)
     assert abs(float(np.mean(err[-10:]))) < 2e-3, np.round(1e3 * err, 2)
+
+
+def test_a_dense_keyframe_link_can_be_tracked(smooth_bundle, tmp_path, monkeypatch):
+    """stitch.dense_keyframe_track: when a dense-linked frame becomes the keyframe, its link to the old
+    keyframe is tracked from the dense match (real pairs over the overlap, whose mount the link fit
+    solves)."""
+    import vision.stitch as stitch_mod
+    from rover.bundle import BundleReader
+    from vision.cli import odometry_at
+    from vision.stitch import Stitcher
+    calls = []
+    real = stitch_mod.track
+
+    def spy(*a, **kw):
+        got = real(*a, **kw)
+        calls.append(len(got[0]))
+        return got
+    monkeypatch.setattr(stitch_mod, "track", spy)
+    rd = BundleReader(smooth_bundle)
+    frames = rd.frames()
+    odo = odometry_at(rd.speed(), np.array([f.t_ns for f in frames]))
+    truth = {int(r["t_ns"]): float(r["heading_rad"]) for r in _rows(smooth_bundle / "sim" / "frames.csv")}
+    cfg = RoverConfig().vision.stitch
+    cfg.dense_keyframe_track = True
+    dense_kf, tracked_links, err = 0, 0, []
+    with Stitcher(cfg, rd.camera(), tmp_path / "out") as st:
+        for k, rec in enumerate(frames):
+            before, n_calls = (st._ref.index if st._ref is not None else None), len(calls)
+            pl = st.add(rec.index, rec.t_ns, rd.read_image(rec), float(odo[k]))
+            if k and st._ref.index == rec.index != before and pl.rung == "dense":
+                dense_kf += 1
+                link = st.chain.frames[-1].links[0]
+                if len(calls) > n_calls and calls[-1] >= cfg.min_inliers:
+                    tracked_links += 1
+                    # the link carries the tracked pairs, not the dense matcher's grid
+                    assert len(link[1]) == min(calls[-1], stitch_mod.TRACK_LINK_POINTS)
+            if pl.H is not None:
+                err.append(math.atan2(pl.H[1, 0], pl.H[0, 0]) + truth[rec.t_ns])
+    assert dense_kf >= 3 and tracked_links >= dense_kf - 1
+    # on this very smooth surface the few tracked corners (about 20 a link) hold the heading less well
+    # than the dense link (median 2.3 against under 1.5 mrad): why the option is off by default
+    err = np.array(err) - err[0]
+    assert np.median(np.abs(err)) < 3e-3, np.round(1e3 * err, 2)
