@@ -99,6 +99,7 @@ vision:
     keyframe_link_track_px: 25  # the keyframe link tracked: corners of the new keyframe followed into the old one by patch alignment (Lucas-Kanade, this window in px), seeded by the fine link, with the link's own keystone fitted (or with mount_solve, the frame's mount): half the fine link's rotation noise (0.06 against 0.14 mrad); 0 = off (range [0, 99])
     keyframe_link_track_ungated: false  # below the fine link's gate (chain_min_frames_per_keyframe) the keyframe link is still tracked (keyframe_link_track_px), seeded by the keyframe match instead of the fine link: the tracked link's heading at low frame rates without the fine pass's cost
     dense_keyframe_track: false  # a dense-linked frame that becomes the keyframe (weak texture) has its link tracked too (keyframe_link_track_px), seeded by the dense match, and its mount fitted on the tracked pairs: on held-out roads from 69.5 to 7.7 mm on one low-texture row, and from 18.0 to 70.6 on another (few corners: bench/RESULTS.md, Stitching, session 13)
+    dense_keyframe_track_min_pairs: 0  # with dense_keyframe_track: a tracked link of fewer pairs than this is not used (the dense link stays); 0 = min_inliers (range [0, 100000])
   detect:
     enabled: true  # run the crack detector during the run
     model: package:crack-yolov8n-seg.onnx  # YOLOv8-seg ONNX model: a path, or package:NAME for one shipped with the software (crack-yolov8n-seg.onnx float, crack-yolov8n-seg.int8.onnx for the Pi)

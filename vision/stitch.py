@@ -285,7 +285,8 @@ class Stitcher:
                 # keyframe (dense_keyframe_track) by the dense match: corners tracked by patch alignment
                 # converge from a pixel or two, and as real pairs they carry the frame's mount
                 s2, d2 = track(gray, r.gray, T, self.cfg.keyframe_link_track_px)
-                if len(s2) >= self.cfg.min_inliers:
+                floor = self.cfg.dense_keyframe_track_min_pairs if dense_track else 0
+                if len(s2) >= max(self.cfg.min_inliers, floor):
                     src, dst, refined = s2, d2, True
             # keypoint pairs: the rigid motion with this frame's mount pitch and height (or with
             # the mount held, against an older frame whose mount was solved)
