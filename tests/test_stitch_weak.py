@@ -58,7 +58,8 @@ def test_weak_texture_heading_stays_within_a_milliradian(smooth_bundle):
     assert abs(float(np.mean(err[-10:]))) < 2e-3, np.round(1e3 * err, 2)
 
 
-def test_a_dense_keyframe_link_can_be_tracked(smooth_bundle, tmp_path, monkeypatch):
+@pytest.mark.parametrize("min_pairs", [0, 100000])
+def test_a_dense_keyframe_link_can_be_tracked(smooth_bundle, tmp_path, monkeypatch, min_pairs):
     """stitch.dense_keyframe_track: when a dense-linked frame becomes the keyframe, its link to the old
     keyframe is tracked from the dense match (real pairs over the overlap, whose mount the link fit
     solves)."""
@@ -80,6 +81,7 @@ def test_a_dense_keyframe_link_can_be_tracked(smooth_bundle, tmp_path, monkeypat
     truth = {int(r["t_ns"]): float(r["heading_rad"]) for r in _rows(smooth_bundle / "sim" / "frames.csv")}
     cfg = RoverConfig().vision.stitch
     cfg.dense_keyframe_track = True
+    cfg.dense_keyframe_track_min_pairs = min_pairs
     dense_kf, tracked_links, err = 0, 0, []
     with Stitcher(cfg, rd.camera(), tmp_path / "out") as st:
         for k, rec in enumerate(frames):
@@ -88,12 +90,17 @@ def test_a_dense_keyframe_link_can_be_tracked(smooth_bundle, tmp_path, monkeypat
             if k and st._ref.index == rec.index != before and pl.rung == "dense":
                 dense_kf += 1
                 link = st.chain.frames[-1].links[0]
-                if len(calls) > n_calls and calls[-1] >= cfg.min_inliers:
+                if len(calls) > n_calls and calls[-1] >= max(cfg.min_inliers, min_pairs):
                     tracked_links += 1
                     # the link carries the tracked pairs, not the dense matcher's grid
                     assert len(link[1]) == min(calls[-1], stitch_mod.TRACK_LINK_POINTS)
+                elif len(calls) > n_calls:
+                    assert len(link[1]) <= 40                # under the floor: the dense link stays
             if pl.H is not None:
                 err.append(math.atan2(pl.H[1, 0], pl.H[0, 0]) + truth[rec.t_ns])
+    if min_pairs:
+        assert dense_kf >= 3 and tracked_links == 0
+        return
     assert dense_kf >= 3 and tracked_links >= dense_kf - 1
     # on this very smooth surface the few tracked corners (about 20 a link) hold the heading less well
     # than the dense link (median 2.3 against under 1.5 mrad): why the option is off by default
