@@ -16,6 +16,8 @@ from vision.rectify import Rectifier
 from vision.register import apply_h, fit_rigid
 from vision.weak_texture import DenseParams, reduce, register_dense
 
+from stitch_support import drive
+
 
 @pytest.fixture(scope="module")
 def model():
@@ -155,25 +157,6 @@ def test_pitch_vibration_gives_no_single_frame_jump(vibrating):
     assert np.hypot(*err.T).max() < 0.01
 
 
-def _drive(bundle, out, **stitch):
-    """Stitch ``bundle`` frame by frame with these StitchConfig values; yields, after each frame,
-    (k, stitcher, placement, keyframe index before the frame, whether the frame became the keyframe)."""
-    from rover.bundle import BundleReader
-    from vision.cli import odometry_at
-    from vision.stitch import Stitcher
-    rd = BundleReader(bundle)
-    frames = rd.frames()
-    odo = odometry_at(rd.speed(), np.array([f.t_ns for f in frames]))
-    cfg = RoverConfig().vision.stitch
-    for key, value in stitch.items():
-        setattr(cfg, key, value)
-    with Stitcher(cfg, rd.camera(), out) as st:
-        for k, rec in enumerate(frames):
-            before = st._ref.index if st._ref is not None else None
-            pl = st.add(rec.index, rec.t_ns, rd.read_image(rec), float(odo[k]))
-            yield k, st, pl, before, bool(k) and st._ref.index == rec.index != before
-
-
 def _observe(k, st, pl, before, new_kf, track_calls):
     """What the drive tests below look at, taken from the stitcher after frame k; ``track_calls``
     (pairs per register.track call) is emptied into this frame's record."""
@@ -229,7 +212,7 @@ class Drives:
             stitch_mod.track = spy
             try:
                 out = self.root / name
-                obs = [_observe(*step, calls) for step in _drive(self.bundle, out, **self.CONFIGS[name])]
+                obs = [_observe(*step, calls) for step in drive(self.bundle, out, **self.CONFIGS[name])]
             finally:
                 stitch_mod.track = real
             self._seen[name] = (obs, out)

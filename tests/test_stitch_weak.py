@@ -13,6 +13,8 @@ from drivers.sim.conditions import Conditions
 from core.config import RoverConfig
 from vision.cli import stitch_bundle
 
+from stitch_support import drive
+
 DIST_M = 2.5
 
 
@@ -64,9 +66,6 @@ def test_a_dense_keyframe_link_can_be_tracked(smooth_bundle, tmp_path, monkeypat
     keyframe is tracked from the dense match (real pairs over the overlap, whose mount the link fit
     solves)."""
     import vision.stitch as stitch_mod
-    from rover.bundle import BundleReader
-    from vision.cli import odometry_at
-    from vision.stitch import Stitcher
     calls = []
     real = stitch_mod.track
 
@@ -75,29 +74,22 @@ def test_a_dense_keyframe_link_can_be_tracked(smooth_bundle, tmp_path, monkeypat
         calls.append(len(got[0]))
         return got
     monkeypatch.setattr(stitch_mod, "track", spy)
-    rd = BundleReader(smooth_bundle)
-    frames = rd.frames()
-    odo = odometry_at(rd.speed(), np.array([f.t_ns for f in frames]))
     truth = {int(r["t_ns"]): float(r["heading_rad"]) for r in _rows(smooth_bundle / "sim" / "frames.csv")}
-    cfg = RoverConfig().vision.stitch
-    cfg.dense_keyframe_track = True
-    cfg.dense_keyframe_track_min_pairs = min_pairs
-    dense_kf, tracked_links, err = 0, 0, []
-    with Stitcher(cfg, rd.camera(), tmp_path / "out") as st:
-        for k, rec in enumerate(frames):
-            before, n_calls = (st._ref.index if st._ref is not None else None), len(calls)
-            pl = st.add(rec.index, rec.t_ns, rd.read_image(rec), float(odo[k]))
-            if k and st._ref.index == rec.index != before and pl.rung == "dense":
-                dense_kf += 1
-                link = st.chain.frames[-1].links[0]
-                if len(calls) > n_calls and calls[-1] >= max(cfg.min_inliers, min_pairs):
-                    tracked_links += 1
-                    # the link carries the tracked pairs, not the dense matcher's grid
-                    assert len(link[1]) == min(calls[-1], stitch_mod.TRACK_LINK_POINTS)
-                elif len(calls) > n_calls:
-                    assert len(link[1]) <= 40                # under the floor: the dense link stays
-            if pl.H is not None:
-                err.append(math.atan2(pl.H[1, 0], pl.H[0, 0]) + truth[rec.t_ns])
+    dense_kf, tracked_links, err, n_calls = 0, 0, [], 0
+    for k, st, pl, before, new_kf in drive(smooth_bundle, tmp_path / "out", dense_keyframe_track=True,
+                                           dense_keyframe_track_min_pairs=min_pairs):
+        if new_kf and pl.rung == "dense":
+            dense_kf += 1
+            link = st.chain.frames[-1].links[0]
+            if len(calls) > n_calls and calls[-1] >= max(st.cfg.min_inliers, min_pairs):
+                tracked_links += 1
+                # the link carries the tracked pairs, not the dense matcher's grid
+                assert len(link[1]) == min(calls[-1], stitch_mod.TRACK_LINK_POINTS)
+            elif len(calls) > n_calls:
+                assert len(link[1]) <= 40                # under the floor: the dense link stays
+        n_calls = len(calls)
+        if pl.H is not None:
+            err.append(math.atan2(pl.H[1, 0], pl.H[0, 0]) + truth[pl.t_ns])
     if min_pairs:
         assert dense_kf >= 3 and tracked_links == 0
         return

@@ -118,7 +118,8 @@ def register_dense(new_small: np.ndarray, old_small: np.ndarray, predicted: np.n
     pick = np.linspace(0, len(xx) - 1, min(len(xx), n)).astype(int)
     old_pts = np.stack([xx[pick] * 4, yy[pick] * 4, np.ones(len(pick))], 1).astype(np.float64)
     old_full = (old_pts @ np.linalg.inv(S).T)[:, :2]
-    src = _through(np.linalg.inv(rigid), old_full)
+    from vision.register import apply_h        # vision.register builds on this module
+    src = apply_h(np.linalg.inv(rigid), old_full)
     src_keystone = None
     if p.keystone:
         # a rigid motion has no room for the two frames' pitch and height difference (a keystone
@@ -126,11 +127,11 @@ def register_dense(new_small: np.ndarray, old_small: np.ndarray, predicted: np.n
         # homography keeps it in the pairs, where the mount fit (vision.mount) can take it out
         H = _homography(old_small, new_small, Ws, valid, crit, S, rigid)
         if H is not None:
-            src_keystone = _rotation_of(rigid, _through(np.linalg.inv(H), old_full), src)
+            src_keystone = _rotation_of(apply_h(np.linalg.inv(H), old_full), src)
     return DenseResult(True, "", rigid, float(cc), src, old_full, src_keystone)
 
 
-def _rotation_of(rigid: np.ndarray, src_h: np.ndarray, src_r: np.ndarray) -> np.ndarray:
+def _rotation_of(src_h: np.ndarray, src_r: np.ndarray) -> np.ndarray:
     """``src_h`` (the homography's points) turned about their centroid so that, as pairs with the
     same older points, they carry the rotation of ``src_r`` (the Euclidean match): the keystone of
     the homography, the rotation of the 3-parameter fit (on weak texture the homography's rotation
@@ -140,11 +141,6 @@ def _rotation_of(rigid: np.ndarray, src_h: np.ndarray, src_r: np.ndarray) -> np.
     dtheta = math.atan2(float((a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum()), float((a * b).sum()))
     c, s = math.cos(dtheta), math.sin(dtheta)
     return ch + a @ np.array([[c, s], [-s, c]])
-
-
-def _through(M: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    q = np.hstack([pts, np.ones((len(pts), 1))]) @ M.T
-    return q[:, :2] / q[:, 2:3]
 
 
 def _homography(old_small, new_small, Ws, valid, crit, S, rigid) -> np.ndarray | None:
@@ -157,8 +153,8 @@ def _homography(old_small, new_small, Ws, valid, crit, S, rigid) -> np.ndarray |
     Hs = np.linalg.inv(Wh.astype(np.float64))
     H = np.linalg.inv(S) @ Hs @ S
     H /= H[2, 2]
+    from vision.register import apply_h
     h, w = old_small.shape
-    corners = np.array([[0, 0, 1], [w, 0, 1], [0, h, 1], [w, h, 1.0]]) @ np.linalg.inv(S).T
-    a, b = corners @ np.linalg.inv(H).T, corners @ np.linalg.inv(rigid).T
-    gap = np.abs(a[:, :2] / a[:, 2:3] - b[:, :2]).max()
+    corners = apply_h(np.linalg.inv(S), np.array([[0, 0], [w, 0], [0, h], [w, h]], np.float64))
+    gap = np.abs(apply_h(np.linalg.inv(H), corners) - apply_h(np.linalg.inv(rigid), corners)).max()
     return H if gap <= KEYSTONE_MAX_PX else None

@@ -1,0 +1,24 @@
+"""Driving the stitcher over a rendered bundle frame by frame, for the stitch tests that look at
+its state after each frame (tests/test_stitch_mount.py, tests/test_stitch_weak.py)."""
+import numpy as np
+
+from core.config import RoverConfig
+
+
+def drive(bundle, out, **stitch):
+    """Stitch ``bundle`` frame by frame with these StitchConfig values; yields, after each frame,
+    (k, stitcher, placement, keyframe index before the frame, whether the frame became the keyframe)."""
+    from rover.bundle import BundleReader
+    from vision.cli import odometry_at
+    from vision.stitch import Stitcher
+    rd = BundleReader(bundle)
+    frames = rd.frames()
+    odo = odometry_at(rd.speed(), np.array([f.t_ns for f in frames]))
+    cfg = RoverConfig().vision.stitch
+    for key, value in stitch.items():
+        setattr(cfg, key, value)
+    with Stitcher(cfg, rd.camera(), out) as st:
+        for k, rec in enumerate(frames):
+            before = st._ref.index if st._ref is not None else None
+            pl = st.add(rec.index, rec.t_ns, rd.read_image(rec), float(odo[k]))
+            yield k, st, pl, before, bool(k) and st._ref.index == rec.index != before
