@@ -78,7 +78,15 @@ def _solve(poses, times_s, links, smoothness, lever_px, iterations, mounts, moun
     if mounts is not None:
         x = np.concatenate([x, mounts], axis=1)
     for _ in range(iterations):
-        rows_J, rows_r = [], []
+        # the normal equations, accumulated block by block: a link touches two frames, a
+        # smoothness row three, so a dense Jacobian (rows x all frames) is mostly zeros
+        A = np.zeros((d * n, d * n))
+        g = np.zeros(d * n)
+
+        def add(cols: np.ndarray, J: np.ndarray, r: np.ndarray) -> None:
+            A[np.ix_(cols, cols)] += J.T @ J
+            g[cols] += J.T @ r
+
         for lk in links:
             pi, pj = x[lk.i], x[lk.j]
             a, b = lk.src, lk.dst
@@ -90,22 +98,24 @@ def _solve(poses, times_s, links, smoothness, lever_px, iterations, mounts, moun
             wa = np.stack([ci * a[:, 0] - si * a[:, 1] + pi[1], si * a[:, 0] + ci * a[:, 1] + pi[2]], 1)
             wb = np.stack([cj * b[:, 0] - sj * b[:, 1] + pj[1], sj * b[:, 0] + cj * b[:, 1] + pj[2]], 1)
             r = (wa - wb).ravel() * lk.weight
-            J = np.zeros((len(r), d * n))
-            da = np.stack([-si * a[:, 0] - ci * a[:, 1], ci * a[:, 0] - si * a[:, 1]], 1).ravel()
-            db = np.stack([-sj * b[:, 0] - cj * b[:, 1], cj * b[:, 0] - sj * b[:, 1]], 1).ravel()
-            J[:, d * lk.i] = da
-            J[0::2, d * lk.i + 1] = 1.0
-            J[1::2, d * lk.i + 2] = 1.0
-            J[:, d * lk.j] -= db
-            J[0::2, d * lk.j + 1] -= 1.0
-            J[1::2, d * lk.j + 2] -= 1.0
+            # columns: frame i's d parameters, then frame j's
+            J = np.zeros((len(r), 2 * d))
+            J[:, 0] = np.stack([-si * a[:, 0] - ci * a[:, 1], ci * a[:, 0] - si * a[:, 1]], 1).ravel()
+            J[0::2, 1] = 1.0
+            J[1::2, 2] = 1.0
+            J[:, d] = -np.stack([-sj * b[:, 0] - cj * b[:, 1], cj * b[:, 0] - sj * b[:, 1]], 1).ravel()
+            J[0::2, d + 1] = -1.0
+            J[1::2, d + 2] = -1.0
             if d == 5:
                 for k in (0, 1):
                     fa, fb = lk.fsrc[..., k], lk.fdst[..., k]
-                    J[:, d * lk.i + 3 + k] = np.stack([ci * fa[:, 0] - si * fa[:, 1], si * fa[:, 0] + ci * fa[:, 1]], 1).ravel()
-                    J[:, d * lk.j + 3 + k] -= np.stack([cj * fb[:, 0] - sj * fb[:, 1], sj * fb[:, 0] + cj * fb[:, 1]], 1).ravel()
-            rows_J.append(J * lk.weight)
-            rows_r.append(r)
+                    J[:, 3 + k] = np.stack([ci * fa[:, 0] - si * fa[:, 1], si * fa[:, 0] + ci * fa[:, 1]], 1).ravel()
+                    J[:, d + 3 + k] = -np.stack([cj * fb[:, 0] - sj * fb[:, 1], sj * fb[:, 0] + cj * fb[:, 1]], 1).ravel()
+            cols = np.r_[d * lk.i:d * lk.i + d, d * lk.j:d * lk.j + d]
+            if lk.i == lk.j:        # a frame linked to itself: both blocks on the same columns
+                J = J[:, :d] + J[:, d:]
+                cols = cols[:d]
+            add(cols, J * lk.weight, r)
         # smoothness: velocity change between consecutive intervals (linear in the poses)
         w = np.sqrt(smoothness)
         q = pivot_px
@@ -117,44 +127,34 @@ def _solve(poses, times_s, links, smoothness, lever_px, iterations, mounts, moun
             # pose's own translation is BEV (0, 0)'s, a corner 0.4 m beside the footprint, and
             # smoothing that point's velocity turned every along-track step into a rotation
             r = np.zeros(3)
-            J = np.zeros((3, d * n))
-            for m, c in coef.items():
+            J = np.zeros((3, 9))
+            for slot, (m, c) in enumerate(sorted(coef.items())):
                 cs, sn = np.cos(x[m, 0]), np.sin(x[m, 0])
                 r += c * w * np.array([lever_px * x[m, 0], cs * q[0] - sn * q[1] + x[m, 1], sn * q[0] + cs * q[1] + x[m, 2]])
-                J[:, d * m:d * m + 3] = c * w * np.array([[lever_px, 0.0, 0.0], [-sn * q[0] - cs * q[1], 1.0, 0.0],
-                                                          [cs * q[0] - sn * q[1], 0.0, 1.0]])
-            rows_J.append(J)
-            rows_r.append(r)
+                J[:, 3 * slot:3 * slot + 3] = c * w * np.array([[lever_px, 0.0, 0.0], [-sn * q[0] - cs * q[1], 1.0, 0.0],
+                                                                [cs * q[0] - sn * q[1], 0.0, 1.0]])
+            cols = np.concatenate([np.arange(d * m, d * m + 3) for m in (k - 2, k - 1, k)])
+            add(cols, J, r)
         if rot_priors:                            # rotation between two frames (a gyro)
-            J = np.zeros((len(rot_priors), d * n))
-            r = np.zeros(len(rot_priors))
-            for m, (i, j, dth, wt) in enumerate(rot_priors):
-                J[m, d * i], J[m, d * j] = wt, -wt
-                r[m] = wt * (x[i, 0] - x[j, 0] - dth)
-            rows_J.append(J)
-            rows_r.append(r)
+            for i, j, dth, wt in rot_priors:
+                add(np.array([d * i, d * j]), np.array([[wt, -wt]]), np.array([wt * (x[i, 0] - x[j, 0] - dth)]))
         if d == 5:                                # zero-mean mount prior on every frame
             mw = np.broadcast_to(np.asarray(mount_weights, dtype=np.float64), (n, 2))
-            J = np.zeros((2 * n, d * n))
             for m in range(n):
-                J[2 * m, d * m + 3] = mw[m, 0]
-                J[2 * m + 1, d * m + 4] = mw[m, 1]
-            rows_J.append(J)
-            rows_r.append((x[:, 3:] * mw).ravel())
+                for k in (0, 1):
+                    col = d * m + 3 + k
+                    A[col, col] += mw[m, k] ** 2
+                    g[col] += mw[m, k] ** 2 * x[m, 3 + k]
             if mean_weights is not None:          # the window's mean mount at the calibration
-                J = np.zeros((2, d * n))
-                J[0, 3::d] = mean_weights[0] / n
-                J[1, 4::d] = mean_weights[1] / n
-                rows_J.append(J)
-                rows_r.append(J @ x.ravel())
-        J = np.concatenate(rows_J)
+                for k in (0, 1):
+                    cols = np.arange(3 + k, d * n, d)
+                    row = np.full((1, n), mean_weights[k] / n)
+                    add(cols, row, row @ x[:, 3 + k])
         free = np.ones(d * n, bool)
         free[:3] = False                          # pose 0 fixed (its mount stays free)
-        J = J[:, free]
-        r = np.concatenate(rows_r)
-        A = J.T @ J + 1e-9 * np.eye(J.shape[1])
+        Af = A[np.ix_(free, free)] + 1e-9 * np.eye(int(free.sum()))
         delta = np.zeros(d * n)
-        delta[free] = np.linalg.solve(A, -J.T @ r)
+        delta[free] = np.linalg.solve(Af, -g[free])
         x += delta.reshape(n, d)
         if np.abs(delta).max() < 1e-6:
             break
