@@ -284,8 +284,7 @@ class Stitcher:
                 # (keyframe_link_track_ungated) by the keyframe match itself, or for a dense-linked new
                 # keyframe (dense_keyframe_track) by the dense match: corners tracked by patch alignment
                 # converge from a pixel or two, and as real pairs they carry the frame's mount
-                cap = {} if gate or dense_track else {"max_corners": self.cfg.keyframe_link_track_ungated_corners}
-                s2, d2 = track(gray, r.gray, T, self.cfg.keyframe_link_track_px, **cap)
+                s2, d2 = track(gray, r.gray, T, self.cfg.keyframe_link_track_px)
                 floor = self.cfg.dense_keyframe_track_min_pairs if dense_track else 0
                 if len(s2) >= max(self.cfg.min_inliers, floor):
                     src, dst, refined = s2, d2, True
