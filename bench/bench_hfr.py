@@ -63,7 +63,7 @@ def yolo_seed_function(confidence: float, params, model=None):
 
 def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg, yolo_confidence: float | None = None,
                    model=None) -> dict:
-    from tools.calibrate_hfr import read_pair, seed_function
+    from vision.hfr.calibrate import read_pair, seed_function
     if seeds == "yolo":
         make_seed = yolo_seed_function(yolo_confidence or cfg.seeds.min_confidence, cfg.seeds, model)
     else:

@@ -82,3 +82,34 @@ def test_calibration_grids_growth_and_the_boundary_snap(tmp_path):
     cfg = load_hfr_config(out)
     assert cfg.morphology.grow_steps == 0 and cfg.boundary.band_px == band and cfg.boundary.psi_min == 0.4
     assert "grid_snap: '0.4'" in out.read_text() or "grid_snap: 0.4" in out.read_text()
+
+
+def test_the_width_term_costs_each_dataset_its_width_error(tmp_path):
+    # one grid point, scored with and without the width term: the objective falls by exactly the
+    # weight times the set's |width error|, and the error is the one vision.scoring reports
+    from vision.hfr.calibrate import _SetWidth
+    data = _dataset(tmp_path / "d", n_train=2)
+    base = load_hfr_config(None)
+    _, plain = C.calibrate(data, ["t0", "t1"], "coarse-truth", base, [0.3], [0.5], log=lambda m: None)
+    _, weighed = C.calibrate(data, ["t0", "t1"], "coarse-truth", base, [0.3], [0.5], log=lambda m: None, width_weight=0.5)
+    err = plain["width_error_d"]
+    assert err != 0.0 and weighed["width_error_d"] == err
+    assert weighed["objective"] == pytest.approx(plain["objective"] - 0.5 * abs(err), abs=2e-4)
+    line = np.zeros((40, 120), bool)
+    line[18:21, 10:110] = True                     # 3 px wide, 100 px long
+    w, t = _SetWidth(), _SetWidth()
+    w.add(line)
+    t.add(line[:, :] | np.roll(line, 3, axis=0))   # the same line drawn 6 px wide
+    assert w.error(t) == pytest.approx(-0.5, abs=0.05)
+    with pytest.raises(ConfigError, match="width weight"):
+        C.calibrate(data, ["t0"], "coarse-truth", base, [0.3], [0.5], log=lambda m: None, width_weight=-1.0)
+
+
+def test_the_tool_writes_the_width_term_into_the_file(tmp_path):
+    data = _dataset(tmp_path / "d", n_train=1)
+    out = tmp_path / "cal.yaml"
+    assert C.main(["--data", str(data), "--split", str(data / "split.json"), "--seeds", "coarse-truth",
+                   "--k1", "0.3", "--k2", "0.5", "--width-weight", "0.5", "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "less 0.5 x |width error| per dataset" in text and "train_width_error_d:" in text
+    load_hfr_config(out)

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tools.calibrate_hfr import coarse_truth_seed
+from vision.hfr.calibrate import coarse_truth_seed
 from vision import metrics as M
 from vision.hfr.refine import load_hfr_config
 from vision.refine_variants import VARIANT_PLAN, make_variant
