@@ -187,13 +187,14 @@ class Drives:
 
     CONFIGS = {
         "default": {},                                                  # mount solve, fine + tracked link, gate 3
-        "gate8": {"chain_min_frames_per_keyframe": 8.0,                 # gates above the 6 frames per keyframe
-                  "mount_min_frames_per_keyframe": 8.0},
+        "gate8": {"chain_min_frames_per_keyframe": 8.0,                 # gates above the 6 frames per keyframe,
+                  "mount_min_frames_per_keyframe": 8.0,                 # nothing tracked below them
+                  "keyframe_link_track_ungated": False},
         "untracked_cross": {"keyframe_link_track_px": 0, "cross_links": 2},
-        "track_ungated": {"chain_min_frames_per_keyframe": 8.0,         # the fine link gated off, the link
-                          "keyframe_link_track_ungated": True},         # still tracked
+        "track_ungated": {"chain_min_frames_per_keyframe": 8.0},        # the fine link gated off, the link
+                                                                        # still tracked (the default)
         "mount_only": {"chain_min_frames_per_keyframe": 8.0,            # the fine link gated off, the mount
-                       "mount_min_frames_per_keyframe": 0.0},           # solved at any motion
+                       "mount_min_frames_per_keyframe": 0.0},           # solved at any motion (the default)
     }
 
     def __init__(self, bundle: Path, root: Path):
@@ -250,7 +251,7 @@ def test_link_fit_with_the_mount_held_corrects_only_the_older_frame(model):
 def test_mount_solve_is_gated_by_frames_per_keyframe(drives):
     """0.5 m/s at 10 fps leaves 6 frames per 0.3 m keyframe: a gate of 8 solves the mounts only
     while the rover speeds up from rest (the first second) and holds them after; the default
-    gate of 3 solves them all the way."""
+    (no gate since session 14) solves them all the way."""
     held_pitch = np.array([o["pitch"] for o in drives("gate8")[0]])
     solved_pitch = np.array([o["pitch"] for o in drives("default")[0]])
     assert np.abs(held_pitch[1:8]).max() > 1e-4            # speeding up: many frames per keyframe
