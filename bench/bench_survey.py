@@ -385,7 +385,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=None, help="the simulated road's seed (default: the config's, 7)")
     ap.add_argument("--sparse", action="store_true",
                     help=f"a sparsely cracked road ({SPARSE}): section densities inside the D6433 curves")
+    ap.add_argument("--join-gap-mm", type=float, default=None,
+                    help="rover-hfr's --join-gap-mm for this run (aligned fragments this far apart are one crack; "
+                         "default: rover-hfr's own); not with --reuse, whose re-measure joins as rover-hfr's default does")
     a = ap.parse_args(argv)
+    if a.reuse and a.join_gap_mm is not None:
+        ap.error("--join-gap-mm needs a fresh rover-hfr run: leave out --reuse")
     import tempfile
     cfg = load_survey_config(a.survey)
     tmp = None
@@ -400,7 +405,8 @@ def main(argv=None) -> int:
            "road": road_overrides(a.seed, a.sparse) if a.bundle is None else "as rendered"}
     if not (a.reuse and (b / "hfr" / "metrics.json").exists()):
         from tools.hfr import HfrOptions, run_hfr
-        res = run_hfr(b, HfrOptions(progress=False, survey=cfg), say=lambda m: print(m, file=sys.stderr))
+        join = {} if a.join_gap_mm is None else {"join_gap_mm": a.join_gap_mm}
+        res = run_hfr(b, HfrOptions(progress=False, survey=cfg, **join), say=lambda m: print(m, file=sys.stderr))
         out["hfr_s"] = round(res.seconds, 1)
         from vision.strip_store import StripStore
         store = StripStore.open(b)
@@ -442,11 +448,16 @@ def _det_records(b: Path, cfg: SurveyConfig):
     """rover-hfr's cracks re-measured from its own mask tiles and the strip (the same code as the run:
     the records with their cells are not written to disk), and the strip's blur the measure read (px)."""
     import cv2
+    from vision.backend.pipeline import HfrOptions
+    from vision.crack_joining import JoinRule
     from vision.strip_store import StripStore
     store = StripStore.open(b)
     T = store.tile_px
     mm = store.mm_per_px
-    idx = CrackIndex(bin_px=max(1, round(10 / mm)), gap_px=round(cfg.crack_rule.join_gap_mm / mm), min_length_px=0)
+    opts = HfrOptions()                          # the run's own join of aligned fragments (rover-hfr's default)
+    join = JoinRule(gap_px=opts.join_gap_mm / mm, max_angle_deg=opts.join_angle_deg) if opts.join_gap_mm > 0 else None
+    idx = CrackIndex(bin_px=max(1, round(10 / mm)), gap_px=round(cfg.crack_rule.join_gap_mm / mm), min_length_px=0,
+                     join=join)
     masks = {}
     for tu, tv in store.tile_keys:
         p = b / "hfr" / "tiles" / f"u{tu:+05d}_v{tv:+05d}.png"

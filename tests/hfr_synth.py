@@ -40,12 +40,14 @@ def coarse_seed(truth: np.ndarray, grow_px: int = 4, gap=(140, 175)) -> np.ndarr
 
 
 def make_bundle(root, length_px: int = 900, width_px: int = 300, tile_px: int = 256, crack: bool = True,
-                detections: bool = True, crack_width_px: int = 3, seed: int = 0, rle: bool = False):
+                detections: bool = True, crack_width_px: int = 3, seed: int = 0, rle: bool = False,
+                gap_px: tuple[int, int] | None = None):
     """A minimal bundle plus a strip (tiles through StripStore) with one long crack.
 
     The crack runs along chainage across several tiles; ``detections.jsonl`` holds coarse
     instances (one per 200 px of crack, polygons in strip pixels) as an on-board detector
-    would write them. Returns (bundle path, truth mask in strip pixels from (0, 0)).
+    would write them. ``gap_px`` (from, to): the crack is missing over those strip columns, in the
+    image and the detections alike. Returns (bundle path, truth mask in strip pixels from (0, 0)).
     """
     import json
     from pathlib import Path
@@ -59,6 +61,8 @@ def make_bundle(root, length_px: int = 900, width_px: int = 300, tile_px: int = 
     (b / "speed.csv").write_text("t_ns,speed_mps,distance_m\n0,0.5,0.0\n1000000000,0.5,0.9\n")
     CameraModel.default().save(b / "camera.yaml")
     truth = crack_truth(width_px, length_px, crack_width_px, amp_px=20.0) if crack else np.zeros((width_px, length_px), bool)
+    if gap_px is not None:
+        truth[:, gap_px[0]:gap_px[1]] = False
     g = road(width_px, length_px, seed)
     soft = cv2.GaussianBlur(truth.astype(np.float32), (0, 0), 0.6)
     img = cv2.cvtColor(np.clip(g - 60 * soft, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)

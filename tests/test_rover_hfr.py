@@ -49,6 +49,18 @@ def test_crack_crossing_tiles_stays_one_crack_and_is_measured(tmp_path):
     assert met["run"]["sci"] == pytest.approx(1.0)
 
 
+@pytest.mark.parametrize("gap_px, join_mm, cracks", [((420, 460), None, 1),    # 40 mm: one crack by default
+                                                      ((420, 460), 0.0, 2),     # the crack rule (25 mm) alone
+                                                      ((400, 470), None, 2)])   # 70 mm: beyond the join
+def test_a_crack_lost_for_a_few_centimetres_counts_once(tmp_path, gap_px, join_mm, cracks):
+    b, _ = make_bundle(tmp_path / "run", length_px=900, tile_px=256, gap_px=gap_px)
+    opts = OPTS if join_mm is None else H.HfrOptions(progress=False, join_gap_mm=join_mm)
+    res = H.run_hfr(b, opts, say=lambda m: None)
+    _, met = _load(b)
+    assert met["run"]["count"] == cracks
+    assert sum(c.length_px for c in res.cracks) == pytest.approx(900 - (gap_px[1] - gap_px[0]), rel=0.08)
+
+
 def test_reads_the_on_board_workers_rle_records(tmp_path):
     b, truth = make_bundle(tmp_path / "run", length_px=600, rle=True)
     assert '"format": "rle"' in (b / "detections.jsonl").read_text()

@@ -49,9 +49,11 @@ class HfrOptions:
     preview_row_px: int = 1600
     bin_mm: float = 10.0
     min_length_mm: float = 0.0         # kept for the crack index; what counts is survey.crack_rule
-    # aligned fragments this far apart are one crack (0 = off: the crack rule, pixels within
-    # survey.crack_rule.join_gap_mm, is the one definition of a crack)
-    join_gap_mm: float = 0.0
+    # aligned fragments this far apart are one crack, beside the crack rule (pixels within
+    # survey.crack_rule.join_gap_mm): a crack the detector loses for a few centimetres is counted
+    # once, as an engineer counts a crack that fades under dirt (rule J, bench/RESULTS.md, Survey,
+    # session 14: count error on a held-out road +11.8 -> +7.9 %); 0 = the crack rule alone
+    join_gap_mm: float = 50.0
     join_angle_deg: float = 35.0
     edge_mm: float = 4.0               # nothing is reported this close to the strip's no-data edge
     # a crack is "confirmed" when at least speck_mm long or detected with at least speck_confidence:
