@@ -22,6 +22,7 @@ import numpy as np
 
 from vision import metrics as M
 from vision.hfr.refine import load_hfr_config, analyse, condition
+from vision.scoring import MeanWidth
 
 STAGES = {"yolo+dilation": "dilation", "yolo+erosion": "erosion", "yolo+hfr": "full"}
 
@@ -77,7 +78,7 @@ def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg, yolo_confidenc
         print(f"(no classical detector: hfr-only skipped: {e})", file=sys.stderr)
     names = ["yolo", *STAGES, "yolo+hfr (masks only)"] + (["hfr-only"] if classical else [])
     counts = {n: [M.PixelCounts(), M.PixelCounts(), [], {}] for n in names}
-    width = {n: [0, 0.0, 0, 0.0] for n in names}      # predicted area, length; labelled area, length
+    width = {n: (MeanWidth(), MeanWidth()) for n in names}      # predicted, labelled
     frags = {n: [] for n in names}
     per_image = {n: [] for n in names}        # exact counts per photo, for the paired bootstrap
     yolo = None
@@ -122,20 +123,18 @@ def photo_accuracy(data: Path, stems: list[str], seeds: str, cfg, yolo_confidenc
             st = M.detection_state(p, truth)
             c[3][st] = c[3].get(st, 0) + 1
             pb = np.asarray(p) > 0
-            w = width[n]
-            w[0] += int(pb.sum())
-            w[1] += M.skeleton_length_px(pb) if pb.any() else 0.0
-            w[2] += int(truth.sum())
-            w[3] += M.skeleton_length_px(truth) if truth.any() else 0.0
+            pred_w, true_w = width[n]
+            pred_w.add(pb)
+            true_w.add(truth)
             frags[n] += fragments_per_crack(pb, truth)
     rows = {}
     for n, (e, t, cl, states) in counts.items():
         rows[n] = {"precision": e.precision, "recall": e.recall, "f1": e.f1, "iou": e.iou,
                    "precision_tol2": t.precision, "recall_tol2": t.recall, "f1_tol2": t.f1, "iou_tol2": t.iou,
                    "cldice": float(np.mean(cl)), "states": states}
-        pa, pl, ta, tl = width[n]
-        if tl > 0 and pl > 0:
-            rows[n]["width_error"] = (pa / pl) / (ta / tl) - 1.0
+        pred_w, true_w = width[n]
+        if true_w.length_px > 0 and pred_w.length_px > 0:
+            rows[n]["width_error"] = pred_w.error(true_w)
         found = [f for f in frags[n] if f > 0]
         rows[n]["fragments_per_found_crack"] = float(np.mean(found)) if found else 0.0
         rows[n]["labelled_cracks_found"] = len(found) / max(len(frags[n]), 1)

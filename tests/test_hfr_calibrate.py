@@ -87,7 +87,7 @@ def test_calibration_grids_growth_and_the_boundary_snap(tmp_path):
 def test_the_width_term_costs_each_dataset_its_width_error(tmp_path):
     # one grid point, scored with and without the width term: the objective falls by exactly the
     # weight times the set's |width error|, and the error is the one vision.scoring reports
-    from vision.hfr.calibrate import _SetWidth
+    from vision.scoring import MeanWidth
     data = _dataset(tmp_path / "d", n_train=2)
     base = load_hfr_config(None)
     _, plain = C.calibrate(data, ["t0", "t1"], "coarse-truth", base, [0.3], [0.5], log=lambda m: None)
@@ -97,7 +97,7 @@ def test_the_width_term_costs_each_dataset_its_width_error(tmp_path):
     assert weighed["objective"] == pytest.approx(plain["objective"] - 0.5 * abs(err), abs=2e-4)
     line = np.zeros((40, 120), bool)
     line[18:21, 10:110] = True                     # 3 px wide, 100 px long
-    w, t = _SetWidth(), _SetWidth()
+    w, t = MeanWidth(), MeanWidth()
     w.add(line)
     t.add(line[:, :] | np.roll(line, 3, axis=0))   # the same line drawn 6 px wide
     assert w.error(t) == pytest.approx(-0.5, abs=0.05)

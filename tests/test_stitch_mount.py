@@ -16,7 +16,7 @@ from vision.rectify import Rectifier
 from vision.register import apply_h, fit_rigid
 from vision.weak_texture import DenseParams, reduce, register_dense
 
-from stitch_support import drive
+from stitch_support import counted_tracking, drive
 
 
 @pytest.fixture(scope="module")
@@ -202,20 +202,9 @@ class Drives:
 
     def __call__(self, name: str) -> tuple[list[dict], Path]:
         if name not in self._seen:
-            import vision.stitch as stitch_mod
-            calls: list[int] = []
-            real = stitch_mod.track
-
-            def spy(*a, **kw):
-                got = real(*a, **kw)
-                calls.append(len(got[0]))
-                return got
-            stitch_mod.track = spy
-            try:
-                out = self.root / name
+            out = self.root / name
+            with counted_tracking() as calls:
                 obs = [_observe(*step, calls) for step in drive(self.bundle, out, **self.CONFIGS[name])]
-            finally:
-                stitch_mod.track = real
             self._seen[name] = (obs, out)
         return self._seen[name]
 

@@ -13,7 +13,7 @@ from drivers.sim.conditions import Conditions
 from core.config import RoverConfig
 from vision.cli import stitch_bundle
 
-from stitch_support import drive
+from stitch_support import counted_tracking, drive
 
 DIST_M = 2.5
 
@@ -61,35 +61,28 @@ def test_weak_texture_heading_stays_within_a_milliradian(smooth_bundle):
 
 
 @pytest.mark.parametrize("min_pairs", [0, 100000])
-def test_a_dense_keyframe_link_can_be_tracked(smooth_bundle, tmp_path, monkeypatch, min_pairs):
+def test_a_dense_keyframe_link_can_be_tracked(smooth_bundle, tmp_path, min_pairs):
     """stitch.dense_keyframe_track: when a dense-linked frame becomes the keyframe, its link to the old
     keyframe is tracked from the dense match (real pairs over the overlap, whose mount the link fit
     solves)."""
-    import vision.stitch as stitch_mod
-    calls = []
-    real = stitch_mod.track
-
-    def spy(*a, **kw):
-        got = real(*a, **kw)
-        calls.append(len(got[0]))
-        return got
-    monkeypatch.setattr(stitch_mod, "track", spy)
+    from vision.stitch import TRACK_LINK_POINTS
     truth = {int(r["t_ns"]): float(r["heading_rad"]) for r in _rows(smooth_bundle / "sim" / "frames.csv")}
     dense_kf, tracked_links, err, n_calls = 0, 0, [], 0
-    for k, st, pl, before, new_kf in drive(smooth_bundle, tmp_path / "out", dense_keyframe_track=True,
-                                           dense_keyframe_track_min_pairs=min_pairs):
-        if new_kf and pl.rung == "dense":
-            dense_kf += 1
-            link = st.chain.frames[-1].links[0]
-            if len(calls) > n_calls and calls[-1] >= max(st.cfg.min_inliers, min_pairs):
-                tracked_links += 1
-                # the link carries the tracked pairs, not the dense matcher's grid
-                assert len(link[1]) == min(calls[-1], stitch_mod.TRACK_LINK_POINTS)
-            elif len(calls) > n_calls:
-                assert len(link[1]) <= 40                # under the floor: the dense link stays
-        n_calls = len(calls)
-        if pl.H is not None:
-            err.append(math.atan2(pl.H[1, 0], pl.H[0, 0]) + truth[pl.t_ns])
+    with counted_tracking() as calls:
+        for k, st, pl, before, new_kf in drive(smooth_bundle, tmp_path / "out", dense_keyframe_track=True,
+                                               dense_keyframe_track_min_pairs=min_pairs):
+            if new_kf and pl.rung == "dense":
+                dense_kf += 1
+                link = st.chain.frames[-1].links[0]
+                if len(calls) > n_calls and calls[-1] >= max(st.cfg.min_inliers, min_pairs):
+                    tracked_links += 1
+                    # the link carries the tracked pairs, not the dense matcher's grid
+                    assert len(link[1]) == min(calls[-1], TRACK_LINK_POINTS)
+                elif len(calls) > n_calls:
+                    assert len(link[1]) <= 40            # under the floor: the dense link stays
+            n_calls = len(calls)
+            if pl.H is not None:
+                err.append(math.atan2(pl.H[1, 0], pl.H[0, 0]) + truth[pl.t_ns])
     if min_pairs:
         assert dense_kf >= 3 and tracked_links == 0
         return

@@ -29,13 +29,36 @@ def _f1(p: float, r: float) -> float:
     return 2 * p * r / (p + r) if p + r > 0 else 0.0
 
 
+class MeanWidth:
+    """A set's mean crack width: the sum of its masks' areas over the sum of their centreline lengths."""
+
+    def __init__(self) -> None:
+        self.area_px = 0
+        self.length_px = 0.0
+
+    def add(self, mask: np.ndarray) -> None:
+        m = np.asarray(mask) > 0
+        if m.any():
+            self.area_px += int(m.sum())
+            self.length_px += skeleton_length_px(m)
+
+    @property
+    def width_px(self) -> float:
+        return self.area_px / self.length_px if self.length_px > 0 else 0.0
+
+    def error(self, truth: "MeanWidth") -> float:
+        """Relative error of this width against ``truth``'s (-1 when nothing was predicted, 0 when
+        the truth has no crack)."""
+        return self.width_px / truth.width_px - 1.0 if truth.length_px > 0 else 0.0
+
+
 class Counts:
     """Pixel counts (and width sums) summed over a set of images."""
 
     def __init__(self) -> None:
         self.tp = self.fp = self.fn = 0
         self.pred_near = self.pred = self.true_near = self.true = 0
-        self.pred_length_px = self.true_length_px = 0.0
+        self.pred_width, self.true_width = MeanWidth(), MeanWidth()
 
     def add(self, pred: np.ndarray, true: np.ndarray, widths: bool = True) -> None:
         p, t = pred > 0, true > 0
@@ -47,8 +70,8 @@ class Counts:
         self.pred_near += int((p & within_px(t, TOLERANCE_PX)).sum())
         self.true_near += int((t & within_px(p, TOLERANCE_PX)).sum())
         if widths:
-            self.pred_length_px += skeleton_length_px(p) if p.any() else 0.0
-            self.true_length_px += skeleton_length_px(t) if t.any() else 0.0
+            self.pred_width.add(p)
+            self.true_width.add(t)
 
     def metrics(self) -> dict[str, float]:
         precision = self.tp / max(self.tp + self.fp, 1)
@@ -61,10 +84,9 @@ class Counts:
                "iou": self.tp / max(self.tp + self.fp + self.fn, 1),
                "precision_tol2": p_tol, "recall_tol2": r_tol, "f1_tol2": f1_tol,
                "iou_tol2": f1_tol / (2.0 - f1_tol) if f1_tol > 0 else 0.0}
-        if self.true_length_px > 0:
-            w_true = self.true / self.true_length_px
-            w_pred = self.pred / self.pred_length_px if self.pred_length_px > 0 else 0.0
-            out.update(width_px=w_pred, true_width_px=w_true, width_error=w_pred / w_true - 1.0)
+        if self.true_width.length_px > 0:
+            out.update(width_px=self.pred_width.width_px, true_width_px=self.true_width.width_px,
+                       width_error=self.pred_width.error(self.true_width))
         return out
 
 

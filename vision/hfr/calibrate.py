@@ -31,6 +31,7 @@ from core.configschema import to_dict
 from core.errors import ConfigError, RoverError
 from vision import metrics as M
 from vision.hfr.refine import HfrConfig, analyse, condition
+from vision.scoring import MeanWidth
 
 
 def training_stems(split_path: Path, data: Path | None = None) -> list[str]:
@@ -143,7 +144,7 @@ def _calibrate_conditioning(pairs, seeds: str, base: HfrConfig, k1_grid, k2_grid
         prepared.append((analyse(img, seed, base, prob), truth, name))
     true_by = {}
     for _, truth, name in prepared:
-        true_by.setdefault(name, _SetWidth()).add(truth)
+        true_by.setdefault(name, MeanWidth()).add(truth)
     names = sorted({name for _, _, name in pairs})
     mb = base.morphology
     results = []
@@ -160,7 +161,7 @@ def _calibrate_conditioning(pairs, seeds: str, base: HfrConfig, k1_grid, k2_grid
         cfg = _configured(base, point)
         exact = {n: M.PixelCounts() for n in names}
         tol = {n: M.PixelCounts() for n in names}
-        width = {n: _SetWidth() for n in names}
+        width = {n: MeanWidth() for n in names}
         for a, truth, name in prepared:
             pred = condition(a, cfg).mask if a is not None else np.zeros_like(truth)
             exact[name] += M.pixel_counts(pred, truth)
@@ -181,27 +182,6 @@ def _calibrate_conditioning(pairs, seeds: str, base: HfrConfig, k1_grid, k2_grid
     score, point, f1, iou, f1t, werr = max(results, key=lambda r: r[0])
     return _configured(base, point), {"objective": round(score, 4), "f1": round(f1, 4), "iou": round(iou, 4), "f1_tol2": round(f1t, 4),
                                       **{f"width_error_{n}": round(werr[n], 4) for n in names}}
-
-
-class _SetWidth:
-    """A set's mean crack width: the sum of mask areas over the sum of centreline lengths (px)."""
-
-    def __init__(self) -> None:
-        self.area_px = 0
-        self.length_px = 0.0
-
-    def add(self, mask: np.ndarray) -> None:
-        m = np.asarray(mask) > 0
-        if m.any():
-            self.area_px += int(m.sum())
-            self.length_px += M.skeleton_length_px(m)
-
-    def error(self, truth: "_SetWidth") -> float:
-        """Relative error of this width against ``truth``'s (-1 when nothing was predicted)."""
-        if truth.length_px <= 0:
-            return 0.0
-        mine = self.area_px / self.length_px if self.length_px > 0 else 0.0
-        return mine / (truth.area_px / truth.length_px) - 1.0
 
 
 def write_calibrated(path: Path, cfg: HfrConfig, info: dict) -> None:
