@@ -26,7 +26,8 @@ import cv2
 import numpy as np
 
 from drivers.base import Frame
-from rover.bundle import check_bundle, write_manifest
+from core.bundle import write_manifest
+from rover.bundle_check import check_bundle
 from rover.session import BundleWriter
 from vision.camera_model import CameraModel
 

@@ -55,7 +55,7 @@ def _config(distance_m: float, speed_mps: float, fps: float, out: Path):
 
 def measure_daemon(distance_m: float, speed_mps: float, fps: float) -> dict:
     import rover.daemon as daemon_mod
-    from rover.bundle import BundleReader
+    from core.bundle import BundleReader
     from rover.session import BundleWriter
 
     written_ns: dict[int, int] = {}

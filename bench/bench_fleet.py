@@ -86,7 +86,7 @@ class TimedLocal:
 
 
 def one_bundle(b: Path, workers: list[int]) -> dict:
-    from tools.hfr import HfrOptions, run_hfr
+    from vision.backend.pipeline import HfrOptions, run_hfr
     from vision.backend.ray_engine import RayEngine
     opts = HfrOptions(progress=False)
     quiet = lambda m: None  # noqa: E731

@@ -175,7 +175,7 @@ def sim_run(distance_m: float, variant: str, seed_confidence: float | None = Non
     from drivers.sim.offline import render_bundle
     from drivers.sim.truth import load_truth
     from core.config import load_config
-    from tools.hfr import HfrOptions, run_hfr
+    from vision.backend.pipeline import HfrOptions, run_hfr
     from vision.crack_joining import JoinRule
     from vision.cli import stitch_bundle
     from vision.strip_store import StripStore

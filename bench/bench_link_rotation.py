@@ -22,6 +22,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+from vision.camera_model import CameraModel
 
 
 def link_errors(bundle: Path, out: Path, track_px: int = 25) -> np.ndarray:
@@ -30,7 +31,7 @@ def link_errors(bundle: Path, out: Path, track_px: int = 25) -> np.ndarray:
     import cv2
     cv2.setNumThreads(1)
     from drivers.sim.truth import load_truth
-    from rover.bundle import BundleReader
+    from core.bundle import BundleReader
     from core.config import RoverConfig
     from vision.cli import odometry_at
     from vision.mount import keystone_free_link
@@ -51,7 +52,7 @@ def link_errors(bundle: Path, out: Path, track_px: int = 25) -> np.ndarray:
         if stage == "bev":
             bev[index] = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
     ang = lambda M: math.atan2(M[1, 0], M[0, 0])
-    with Stitcher(cfg, rd.camera(), out, debug=keep_bev) as st:
+    with Stitcher(cfg, CameraModel.load(rd.camera_yaml), out, debug=keep_bev) as st:
         seen = []
         register = st.fine.register
 

@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from vision.camera_model import CameraModel
 
 
 def bundle_for(work: Path, distance_m: float) -> Path:
@@ -69,13 +70,13 @@ def measure_ours(bundle: Path, localise: bool) -> dict:
     import cv2
     cv2.setNumThreads(1)
     from drivers.sim.truth import load_truth
-    from rover.bundle import BundleReader
+    from core.bundle import BundleReader
     from core.config import RoverConfig
     from vision.cli import odometry_at
     from vision.register import apply_h
     from vision.stitch import Stitcher
     rd = BundleReader(bundle)
-    cam, frames = rd.camera(), rd.frames()
+    cam, frames = CameraModel.load(rd.camera_yaml), rd.frames()
     truth = load_truth(bundle / "sim")
     tf = truth.frames
     tpose = {int(t): (x, y, z, hd, p) for t, x, y, z, hd, p in
@@ -155,11 +156,11 @@ def measure_peer(bundle: Path, distance_m: float, mode: str) -> dict:
     import cv2
     cv2.setNumThreads(1)
     from drivers.sim.truth import load_truth
-    from rover.bundle import BundleReader
+    from core.bundle import BundleReader
     from core.config import RoverConfig
     from vision.rectify import Rectifier
     rd = BundleReader(bundle)
-    cam, frames = rd.camera(), rd.frames()
+    cam, frames = CameraModel.load(rd.camera_yaml), rd.frames()
     truth = load_truth(bundle / "sim")
     tf = truth.frames
     n = int(distance_m / 0.05) + 1
@@ -232,12 +233,12 @@ def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: b
     import cv2
     cv2.setNumThreads(1)
     from drivers.sim.truth import load_truth
-    from rover.bundle import BundleReader
+    from core.bundle import BundleReader
     from core.config import RoverConfig
     from vision.cli import odometry_at
     from vision.stitch import Stitcher
     rd = BundleReader(bundle)
-    cam, frames = rd.camera(), rd.frames()
+    cam, frames = CameraModel.load(rd.camera_yaml), rd.frames()
     tf = load_truth(bundle / "sim").frames
     tpose = {int(t): (x, y) for t, x, y in zip(tf["t_ns"], tf["x_m"], tf["y_m"])}
     tdist = {int(t): d for t, d in zip(tf["t_ns"], tf["distance_m"])}

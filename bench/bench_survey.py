@@ -404,7 +404,7 @@ def main(argv=None) -> int:
            # a bundle given: its own road (the seed is in its sim/road.json), not these options
            "road": road_overrides(a.seed, a.sparse) if a.bundle is None else "as rendered"}
     if not (a.reuse and (b / "hfr" / "metrics.json").exists()):
-        from tools.hfr import HfrOptions, run_hfr
+        from vision.backend.pipeline import HfrOptions, run_hfr
         join = {} if a.join_gap_mm is None else {"join_gap_mm": a.join_gap_mm}
         res = run_hfr(b, HfrOptions(progress=False, survey=cfg, **join), say=lambda m: print(m, file=sys.stderr))
         out["hfr_s"] = round(res.seconds, 1)

@@ -34,7 +34,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rover.bundle import write_manifest
+from core.bundle import write_manifest
 from rover.upload.client import BundleUploader
 from vision.camera_model import CameraModel
 

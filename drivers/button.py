@@ -17,7 +17,7 @@ import time
 from drivers.base import OperatorEvent, OperatorInput, drain
 from core.config import ButtonConfig
 from core.errors import HardwareError
-from rover.pi_imports import explain_import_failure
+from drivers.pi_imports import explain_import_failure
 
 log = logging.getLogger(__name__)
 

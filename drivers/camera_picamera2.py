@@ -27,7 +27,7 @@ from __future__ import annotations
 from drivers.base import Camera, Frame
 from core.config import RoverConfig
 from core.errors import BundleError, CameraError, CameraStallError
-from rover.pi_imports import explain_import_failure
+from drivers.pi_imports import explain_import_failure
 from vision.camera_model import CameraModel
 
 BUFFERS = 4

@@ -14,7 +14,7 @@ import time
 from typing import Callable
 
 from drivers.base import Camera, Frame
-from rover.bundle import BundleReader
+from core.bundle import BundleReader
 from core.config import RoverConfig
 from core.errors import BundleError, CameraError, CameraStallError
 from vision.camera_model import CameraModel
@@ -30,7 +30,7 @@ class ReplayCamera(Camera):
         try:
             self._reader = BundleReader(src)
             self._records = self._reader.frames()
-            self._model = self._reader.camera()
+            self._model = CameraModel.load(self._reader.camera_yaml)
         except BundleError as e:
             raise CameraError(f"replay camera: cannot play {src}: {e}") from e
         if not self._records:

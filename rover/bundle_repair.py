@@ -12,11 +12,11 @@ import os
 import re
 from pathlib import Path
 
-from rover.bundle import MANIFEST, BundleReader, write_manifest
+from core.bundle import MANIFEST, BundleReader, write_manifest
 from rover.bundle_lock import BundleLock
 from core.configschema import safe_load_bounded
 from core.errors import BundleError, ConfigError
-from rover.safepath import links_under
+from core.safepath import links_under
 
 _LOG_SUFFIXES = (".csv", ".jsonl")
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from rover.bundle import check_bundle
+from rover.bundle_check import check_bundle
 from rover.bundle_repair import repair_bundle
 
 

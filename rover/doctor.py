@@ -58,7 +58,7 @@ def _user_groups(user: str) -> set[str] | None:
 
 
 def check_imports_for(cfg: RoverConfig) -> list[Check]:
-    from rover.pi_imports import check_imports
+    from drivers.pi_imports import check_imports
     wanted = []
     if cfg.camera.backend == "picamera2":
         wanted += ["libcamera", "simplejpeg", "picamera2"]

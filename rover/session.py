@@ -18,7 +18,6 @@ Thread-safe: the vision worker logs events from its own thread.
 """
 from __future__ import annotations
 
-import datetime as dt
 import hashlib
 import json
 import logging
@@ -35,24 +34,17 @@ import numpy as np
 import yaml
 
 from drivers.base import Frame, Odometry, Pose
-from rover.bundle import write_manifest
+from core.bundle import write_manifest
 from rover.bundle_lock import BundleLock
 from core.errors import BundleError, DiskFullError
 from core.fileio import write_atomic
+from core.clock import utc_iso, utc_now
 
 log = logging.getLogger(__name__)
 
 FRAMES_HEADER = "index,t_ns,file,seq,exposure_us,analogue_gain\n"
 SPEED_HEADER = "t_ns,speed_mps,distance_m\n"
 POSE_HEADER = "t_ns,x_m,y_m,heading_rad,cam_tilt_deg\n"
-
-
-def utc_now() -> dt.datetime:
-    return dt.datetime.now(dt.timezone.utc)
-
-
-def utc_iso(t: dt.datetime) -> str:
-    return t.strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
 
 
 class _AppendLog:

@@ -5,12 +5,13 @@ from contextlib import contextmanager
 import numpy as np
 
 from core.config import RoverConfig
+from vision.camera_model import CameraModel
 
 
 def drive(bundle, out, **stitch):
     """Stitch ``bundle`` frame by frame with these StitchConfig values; yields, after each frame,
     (k, stitcher, placement, keyframe index before the frame, whether the frame became the keyframe)."""
-    from rover.bundle import BundleReader
+    from core.bundle import BundleReader
     from vision.cli import odometry_at
     from vision.stitch import Stitcher
     rd = BundleReader(bundle)
@@ -19,7 +20,7 @@ def drive(bundle, out, **stitch):
     cfg = RoverConfig().vision.stitch
     for key, value in stitch.items():
         setattr(cfg, key, value)
-    with Stitcher(cfg, rd.camera(), out) as st:
+    with Stitcher(cfg, CameraModel.load(rd.camera_yaml), out) as st:
         for k, rec in enumerate(frames):
             before = st._ref.index if st._ref is not None else None
             pl = st.add(rec.index, rec.t_ns, rd.read_image(rec), float(odo[k]))

@@ -8,7 +8,8 @@ import os
 
 import pytest
 
-from rover.bundle import BundleReader, check_bundle, write_manifest
+from core.bundle import BundleReader, write_manifest
+from rover.bundle_check import check_bundle
 from rover.bundle_repair import repair_bundle
 from core.errors import BundleError, ConfigError
 from rover.upload.client import BundleUploader
@@ -71,7 +72,7 @@ def test_camera_yaml_alias_bomb_is_refused_quickly(tmp_path):
     root = make_minimal(tmp_path / "b")
     (root / "camera.yaml").write_text(BOMB)
     with pytest.raises(BundleError, match="expands to more than"):
-        BundleReader(root).camera()
+        CameraModel.load(BundleReader(root).camera_yaml)
     assert any("expands to more than" in p for p in check_bundle(root))
 
 
@@ -99,7 +100,7 @@ def test_nan_in_camera_yaml_is_refused(tmp_path):
     import yaml
     (root / "camera.yaml").write_text(yaml.safe_dump(d))
     with pytest.raises(BundleError, match="finite"):
-        BundleReader(root).camera()
+        CameraModel.load(BundleReader(root).camera_yaml)
 
 
 def test_reversed_frame_timestamps_are_refused(tmp_path):

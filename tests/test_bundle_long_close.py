@@ -7,9 +7,9 @@ import sys
 
 import numpy as np
 
-import rover.bundle as bundle_mod
+import core.bundle as bundle_mod
 from drivers.base import Frame, Odometry
-from rover.bundle import check_bundle
+from rover.bundle_check import check_bundle
 from rover.bundle_lock import BundleLock
 from rover.session import BundleWriter
 from vision.camera_model import CameraModel

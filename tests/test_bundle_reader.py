@@ -5,7 +5,8 @@ import cv2
 import numpy as np
 import pytest
 
-from rover.bundle import BundleReader, check_bundle, write_manifest
+from core.bundle import BundleReader, write_manifest
+from rover.bundle_check import check_bundle
 from core.errors import BundleError
 from vision.camera_model import CameraModel
 
@@ -30,7 +31,7 @@ def test_minimal_bundle_reads(tmp_path):
     assert rd.read_image(frames[1]).shape == (60, 80, 3)
     assert rd.speed()["distance_m"][-1] == pytest.approx(0.01)
     assert rd.pose() is None and rd.events() == [] and rd.manifest() is None
-    assert rd.camera().width == 80
+    assert CameraModel.load(rd.camera_yaml).width == 80
 
 
 def test_torn_last_line_is_skipped_but_a_bad_middle_line_is_an_error(tmp_path):

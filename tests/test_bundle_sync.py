@@ -9,7 +9,7 @@ import pytest
 
 import rover.session as session_mod
 from core.errors import BundleError, DiskFullError
-from rover.bundle import check_bundle
+from rover.bundle_check import check_bundle
 from test_bundle_writer import _frame, _writer
 
 

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from drivers.base import Frame, Odometry, Pose
-from rover.bundle import BundleReader, check_bundle
+from core.bundle import BundleReader
+from rover.bundle_check import check_bundle
 from rover.bundle_repair import rehash_bundle, repair_bundle
 from rover.cli import main as rover_main
 from core.errors import BundleError, DiskFullError
@@ -45,7 +46,7 @@ def test_written_bundle_is_sound_and_readable(tmp_path):
     assert rd.speed()["distance_m"][-1] == pytest.approx(0.2)
     assert rd.pose()["x_m"][4] == pytest.approx(0.2)
     assert rd.events()[0]["event"] == "state" and "utc" in rd.events()[0]
-    assert rd.camera().width == 160
+    assert CameraModel.load(rd.camera_yaml).width == 160
     assert man["counts"]["frames"] == 5 and man["vehicle"] == "rover01"
     assert set(man["files"]) >= {"frames.csv", "speed.csv", "pose.csv", "events.jsonl",
                                   "camera.yaml", "config.yaml", "frames/000004.jpg"}

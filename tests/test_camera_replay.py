@@ -10,9 +10,10 @@ import pytest
 
 from drivers.camera_replay import ReplayCamera
 from drivers.sim.offline import render_bundle
-from rover.bundle import BundleReader
+from core.bundle import BundleReader
 from core.config import load_config
 from core.errors import CameraError, CameraStallError
+from vision.camera_model import CameraModel
 
 SIM = {"camera": {"width": 160, "height": 120, "fps": 20.0},
        "sim": {"road": {"length_m": 4.0, "width_m": 1.2, "resolution_mm": 3.0}}}
@@ -32,7 +33,7 @@ def test_plays_every_frame_rebased_and_paced(recorded):
     rd = BundleReader(recorded)
     recs = rd.frames()
     with ReplayCamera(replay_cfg(recorded)) as cam:
-        assert cam.camera_model().to_dict() == rd.camera().to_dict()
+        assert cam.camera_model().to_dict() == CameraModel.load(rd.camera_yaml).to_dict()
         assert (cam.width, cam.height) == (160, 120)
         t_start = time.monotonic_ns()
         cam.start()

@@ -4,9 +4,11 @@ import sys
 import pytest
 
 from daemon_support import DaemonThread, NotifySocket, fast_config
-from rover.bundle import BundleReader, check_bundle
+from core.bundle import BundleReader
+from rover.bundle_check import check_bundle
 from rover.daemon import Daemon
 from core.errors import CameraError, CameraStallError, ConfigError, HardwareError, SerialLinkError
+from vision.camera_model import CameraModel
 
 
 def _recorded(tmp_path):
@@ -32,7 +34,7 @@ def test_replay_camera_feeds_a_run_until_the_recording_ends(tmp_path):
     assert check_bundle(out) == []
     frames = BundleReader(out).frames()
     assert 0 < len(frames) <= n_src
-    assert BundleReader(out).camera().width == BundleReader(src).camera().width
+    assert CameraModel.load(BundleReader(out).camera_yaml).width == CameraModel.load(BundleReader(src).camera_yaml).width
     assert BundleReader(out).manifest()["stop_reason"].startswith("fault: CameraStallError")
 
 

@@ -12,7 +12,9 @@ import pytest
 import yaml
 
 from daemon_support import NotifySocket
-from rover.bundle import BundleReader, check_bundle
+from core.bundle import BundleReader
+from rover.bundle_check import check_bundle
+from vision.camera_model import CameraModel
 
 
 def _config(tmp_path, out):
@@ -70,7 +72,7 @@ def test_kill_9_mid_run_loses_at_most_the_frame_in_flight_and_repair_makes_it_so
         assert rd.read_image(rec).shape == (240, 320, 3)
     names = {f.name for f in (bundle / "frames").iterdir() if not f.name.startswith(".")}
     assert names >= {rec.file.split("/")[1] for rec in frames}
-    rd.speed(), rd.pose(), rd.events(), rd.camera()
+    rd.speed(), rd.pose(), rd.events(), CameraModel.load(rd.camera_yaml)
     # every frame the daemon had reported recorded (STATUS run_frames, sent after each frame's
     # frames.csv line) is on disk: the kill lost at most the frame being encoded. (A time bound,
     # "the last frame on disk at most 1 s before the kill", fails where the machine starved the

@@ -4,7 +4,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from rover.bundle import BundleReader, check_bundle
+from core.bundle import BundleReader
+from rover.bundle_check import check_bundle
 from rover.cli import main as rover_main
 from core.errors import ConfigError
 

@@ -10,7 +10,8 @@ import pytest
 import yaml
 
 from daemon_support import DaemonThread, NotifySocket, fast_config
-from rover.bundle import BundleReader, check_bundle
+from core.bundle import BundleReader
+from rover.bundle_check import check_bundle
 from rover.daemon import Daemon, State
 from core.errors import CameraStallError, DiskFullError, MotorLinkLostError, VisionError
 

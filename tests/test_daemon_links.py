@@ -10,7 +10,8 @@ from drivers.motor_serial import SerialMotorController
 from drivers.sim.motor_controller import SimMotorControllerServer
 from drivers.sim.pty import PtyPair
 from drivers.sim.vehicle import SimVehicle
-from rover.bundle import BundleReader, check_bundle
+from core.bundle import BundleReader
+from rover.bundle_check import check_bundle
 from rover.daemon import State
 from core.errors import MotorLinkLostError
 from rover.motor_loop import MotorLoop

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from daemon_support import DaemonThread, NotifySocket, fast_config
-from rover.bundle import BundleReader, check_bundle
+from core.bundle import BundleReader
+from rover.bundle_check import check_bundle
 from rover.daemon import State
 
 

@@ -10,7 +10,8 @@ import pytest
 import rover.daemon as daemon_mod
 from daemon_support import DaemonThread, fast_config
 from drivers.base import Frame, Odometry, Pose
-from rover.bundle import BundleReader, check_bundle
+from core.bundle import BundleReader
+from rover.bundle_check import check_bundle
 from rover.daemon import State
 from core.errors import VisionError
 from rover.vision_worker import VisionWorker

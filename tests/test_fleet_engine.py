@@ -14,6 +14,7 @@ import pytest
 
 from core.errors import BundleError, ClusterError
 from tools import hfr as H
+from vision.backend.pipeline import HfrOptions, run_hfr
 from vision.backend.lock import BundleLock
 
 from hfr_synth import make_bundle
@@ -22,7 +23,7 @@ ray = pytest.importorskip("ray")
 from vision.backend.ray_engine import RayEngine, SeedSpec, TileWorker  # noqa: E402
 from vision.backend.seeding import default_model, model_blob  # noqa: E402
 
-OPTS = H.HfrOptions(progress=False)
+OPTS = HfrOptions(progress=False)
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -112,35 +113,35 @@ def sim_bundle(tmp_path_factory):
 @pytest.mark.parametrize("variant", ["yolo+hfr", "hfr-only"])
 def test_real_bundle_same_files_from_both_engines_and_any_worker_count(cluster, sim_bundle, variant):
     """yolo+hfr detects afresh with the shipped ONNX model in the workers; hfr-only seeds classically."""
-    opts = H.HfrOptions(variant=variant, progress=False)
-    local = H.run_hfr(sim_bundle, opts, say=lambda m: None)
+    opts = HfrOptions(variant=variant, progress=False)
+    local = run_hfr(sim_bundle, opts, say=lambda m: None)
     want = snapshot(sim_bundle)
     assert local.tiles > 2 and want["tiles"]
     for workers in ((1, 2) if variant == "hfr-only" else (2,)):     # the detector's ONNX runs are the slow part
         with RayEngine(workers=workers) as eng:
-            res = H.run_hfr(sim_bundle, opts, say=lambda m: None, engine=eng)
+            res = run_hfr(sim_bundle, opts, say=lambda m: None, engine=eng)
         assert res.tiles == local.tiles
         assert snapshot(sim_bundle) == want, f"{variant}, {workers} worker(s)"
 
 
 def test_bundle_detections_are_sent_with_their_windows(cluster, tmp_path):
     b, _ = make_bundle(tmp_path / "run", length_px=900)
-    local = H.run_hfr(b, OPTS, say=lambda m: None)
+    local = run_hfr(b, OPTS, say=lambda m: None)
     want = snapshot(b)
     with RayEngine(workers=2) as eng:
-        res = H.run_hfr(b, OPTS, say=lambda m: None, engine=eng)
+        res = run_hfr(b, OPTS, say=lambda m: None, engine=eng)
     assert len(res.cracks) == len(local.cracks) == 1 and res.notes == local.notes
     assert snapshot(b) == want
 
 
 def test_a_worker_killed_mid_tile_is_retried_and_the_result_is_the_same(cluster, tmp_path):
     b, _ = make_bundle(tmp_path / "run", length_px=1100, detections=False)
-    H.run_hfr(b, OPTS, say=lambda m: None, detector=KillOnce(None))
+    run_hfr(b, OPTS, say=lambda m: None, detector=KillOnce(None))
     want = snapshot(b)
     marker = tmp_path / "killed"
     with RayEngine(workers=2) as eng:
         before = eng.worker_pids()
-        H.run_hfr(b, OPTS, say=lambda m: None, detector=KillOnce(str(marker)), engine=eng)
+        run_hfr(b, OPTS, say=lambda m: None, detector=KillOnce(str(marker)), engine=eng)
         after = eng.worker_pids()
     assert marker.exists()                                  # a worker did die in a tile
     assert len(set(before) - set(after)) == 1               # ... and Ray started another in its place
@@ -169,22 +170,22 @@ def test_the_model_travels_to_the_workers_as_bytes(cluster, tmp_path):
 
 def test_a_bundle_is_never_refined_twice_at_once(tmp_path):
     b, _ = make_bundle(tmp_path / "run", length_px=300)
-    H.run_hfr(b, OPTS, say=lambda m: None)
+    run_hfr(b, OPTS, say=lambda m: None)
     before = snapshot(b)
     (b / ".hfr.tmp").mkdir()
     (b / ".hfr.tmp" / "half-built").write_text("another run's work")
     with BundleLock(b):
         with pytest.raises(BundleError, match="already being refined"):
-            H.run_hfr(b, OPTS, say=lambda m: None)
+            run_hfr(b, OPTS, say=lambda m: None)
         # the other run's folder and the last result are untouched
         assert (b / ".hfr.tmp" / "half-built").exists() and snapshot(b) == before
-    H.run_hfr(b, OPTS, say=lambda m: None)                  # free again once it ends
+    run_hfr(b, OPTS, say=lambda m: None)                  # free again once it ends
     assert not (b / ".hfr.tmp").exists()
 
 
 def test_cli_engine_ray_starts_and_stops_its_own_local_ray(tmp_path):
     b, _ = make_bundle(tmp_path / "run", length_px=600)
-    H.run_hfr(b, OPTS, say=lambda m: None)
+    run_hfr(b, OPTS, say=lambda m: None)
     want = snapshot(b)
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     p = subprocess.run([sys.executable, "-m", "tools.hfr", str(b), "--quiet", "--engine", "ray", "--workers", "2"],

@@ -16,6 +16,7 @@ import pytest
 from rover.upload.hfrqueue import IngestDB
 from rover.upload.worker import HfrWorker
 from tools import hfr as H
+from vision.backend.pipeline import HfrOptions, run_hfr
 
 from hfr_synth import make_bundle
 from test_upload_harness import IngestProcess, write_tokens
@@ -25,7 +26,7 @@ from vision.backend.cluster import LocalCluster  # noqa: E402
 from vision.backend.ray_engine import RayEngine  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
-OPTS = H.HfrOptions(progress=False)
+OPTS = HfrOptions(progress=False)
 
 # rover-hfr, except that a bundle named *fail* gets a detector that raises inside the Ray worker
 FAILING_HFR = r'''
@@ -99,11 +100,11 @@ def wait_jobs(data: Path, n: int, states=("done", "failed"), timeout_s: float = 
 
 def test_bundles_run_across_two_nodes_with_the_same_files(cluster, tmp_path):
     b, _ = make_bundle(tmp_path / "run", length_px=1000)
-    H.run_hfr(b, OPTS, say=lambda m: None)
+    run_hfr(b, OPTS, say=lambda m: None)
     want = snapshot(b)
     with RayEngine(cluster.address, workers=2) as eng:
         assert len(set(eng.worker_nodes())) == 2          # one tile worker on each node
-        H.run_hfr(b, OPTS, say=lambda m: None, engine=eng)
+        run_hfr(b, OPTS, say=lambda m: None, engine=eng)
     assert snapshot(b) == want
 
 

@@ -14,12 +14,14 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from rover.bundle import BundleReader, check_bundle
+from core.bundle import BundleReader
+from rover.bundle_check import check_bundle
 from core.errors import BundleError, ConfigError, ProtocolError
 from rover.upload import tus
 from rover.upload.assemble import parse_manifest
 from test_upload_harness import TOKENS, IngestProcess, get_json, write_tokens
 from vision.hfr.bundle_seeds import DetectionSeeds
+from vision.camera_model import CameraModel
 
 FUZZ = settings(max_examples=120, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
@@ -134,7 +136,7 @@ def test_bundle_readers_return_or_raise_bundle_error(frames, speed, pose, camera
         (root / "detections.jsonl").write_text("\n".join(detections))
         assert isinstance(check_bundle(root), list)
         rd = BundleReader(root)
-        for read in (rd.frames, rd.speed, rd.pose, rd.camera, rd.events, rd.manifest):
+        for read in (rd.frames, rd.speed, rd.pose, lambda: CameraModel.load(rd.camera_yaml), rd.events, rd.manifest):
             try:
                 read()
             except (BundleError, ConfigError):

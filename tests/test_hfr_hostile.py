@@ -9,6 +9,7 @@ import pytest
 
 from core.errors import RoverError
 from tools import hfr as H
+from vision.backend.pipeline import HfrOptions, run_hfr
 from vision.hfr.bundle_seeds import DetectionSeeds
 
 from hfr_synth import make_bundle
@@ -32,6 +33,6 @@ def test_a_failed_stitch_is_a_failed_run(tmp_path):
     rows = (b / "frames.csv").read_text().splitlines()
     (b / "frames.csv").write_text("\n".join([rows[0], *reversed(rows[1:])]) + "\n")   # stitching must fail
     with pytest.raises(RoverError, match="stitching failed"):
-        H.run_hfr(b, H.HfrOptions(progress=False), say=lambda m: None)
+        run_hfr(b, HfrOptions(progress=False), say=lambda m: None)
     assert H.main([str(b), "--quiet"]) != 0
     assert not (b / "hfr" / "metrics.json").exists()

@@ -2,7 +2,7 @@
 import cv2
 import numpy as np
 
-from tools import hfr as H
+from vision.backend.pipeline import HfrOptions, run_hfr
 from vision.camera_model import CameraModel
 from vision.no_data import fill_no_data, reflect_no_data
 from vision.strip_store import RunMapping, StripStore
@@ -50,7 +50,7 @@ def test_rover_hfr_shows_its_detector_mirrored_road_not_a_flat_fill(tmp_path):
         seen.append(bgr.copy())
         return np.zeros(bgr.shape[:2], np.uint8)
 
-    H.run_hfr(b, H.HfrOptions(variant="yolo", progress=False), say=lambda m: None, detector=lambda name: detect)
+    run_hfr(b, HfrOptions(variant="yolo", progress=False), say=lambda m: None, detector=lambda name: detect)
     assert seen
     # every window holds strip rows 0..59 (no-data) at its rows 64..123 or lower: those windows
     # over the top edge show textured road there, not one flat colour

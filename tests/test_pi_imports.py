@@ -6,7 +6,7 @@ import pytest
 
 from core.config import ButtonConfig, load_config
 from core.errors import CameraError, HardwareError
-from rover.pi_imports import check_imports, explain_import_failure
+from drivers.pi_imports import check_imports, explain_import_failure
 from vision.camera_model import CameraModel
 
 ABI = "numpy.dtype size changed, may indicate binary incompatibility. Expected 96 from C header, got 88 from PyObject"

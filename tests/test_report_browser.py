@@ -9,7 +9,7 @@ import subprocess
 
 import pytest
 
-from tools import hfr as H
+from vision.backend.pipeline import HfrOptions, run_hfr
 
 from hfr_synth import make_bundle
 
@@ -30,7 +30,7 @@ def _dump_dom(page, tmp_path, fragment: str = "") -> str:
 @pytest.mark.parametrize("crack", [True, False])
 def test_report_renders_and_its_images_load(tmp_path, crack):
     b, _ = make_bundle(tmp_path / "20261214T060000Z_rover07", length_px=900, crack=crack)
-    H.run_hfr(b, H.HfrOptions(progress=False, preview_max_px=500, preview_row_px=300), say=lambda m: None)
+    run_hfr(b, HfrOptions(progress=False, preview_max_px=500, preview_row_px=300), say=lambda m: None)
     page = b / "hfr" / "report.html"
     text = page.read_text()
     assert "http://" not in text.replace("http://www.w3.org/2000/svg", "") and "https://" not in text

@@ -8,12 +8,13 @@ import pytest
 
 from core.errors import BundleError, ModelError, RoverError
 from tools import hfr as H
+from vision.backend.pipeline import HfrOptions, run_hfr
 from vision import metrics as M
 from vision.strip_store import StripStore
 
 from hfr_synth import coarse_seed, make_bundle
 
-OPTS = H.HfrOptions(progress=False)
+OPTS = HfrOptions(progress=False)
 
 
 def _load(b):
@@ -23,7 +24,7 @@ def _load(b):
 
 def test_crack_crossing_tiles_stays_one_crack_and_is_measured(tmp_path):
     b, truth = make_bundle(tmp_path / "run", length_px=900, tile_px=256)
-    res = H.run_hfr(b, OPTS, say=lambda m: None)
+    res = run_hfr(b, OPTS, say=lambda m: None)
     geo, met = _load(b)
     cracks = [f for f in geo["features"] if f["properties"]["kind"] == "crack"]
     assert len(cracks) == 1 and met["run"]["count"] == 1          # 4 tiles long, one crack
@@ -54,8 +55,8 @@ def test_crack_crossing_tiles_stays_one_crack_and_is_measured(tmp_path):
                                                       ((400, 470), None, 2)])   # 70 mm: beyond the join
 def test_a_crack_lost_for_a_few_centimetres_counts_once(tmp_path, gap_px, join_mm, cracks):
     b, _ = make_bundle(tmp_path / "run", length_px=900, tile_px=256, gap_px=gap_px)
-    opts = OPTS if join_mm is None else H.HfrOptions(progress=False, join_gap_mm=join_mm)
-    res = H.run_hfr(b, opts, say=lambda m: None)
+    opts = OPTS if join_mm is None else HfrOptions(progress=False, join_gap_mm=join_mm)
+    res = run_hfr(b, opts, say=lambda m: None)
     _, met = _load(b)
     assert met["run"]["count"] == cracks
     assert sum(c.length_px for c in res.cracks) == pytest.approx(900 - (gap_px[1] - gap_px[0]), rel=0.08)
@@ -64,14 +65,14 @@ def test_a_crack_lost_for_a_few_centimetres_counts_once(tmp_path, gap_px, join_m
 def test_reads_the_on_board_workers_rle_records(tmp_path):
     b, truth = make_bundle(tmp_path / "run", length_px=600, rle=True)
     assert '"format": "rle"' in (b / "detections.jsonl").read_text()
-    res = H.run_hfr(b, OPTS, say=lambda m: None)
+    res = run_hfr(b, OPTS, say=lambda m: None)
     assert len(res.cracks) == 1 and not any("unreadable line" in n for n in res.notes)
     assert res.cracks[0].length_px == pytest.approx(M.measure_crack(truth).length_px, rel=0.05)
 
 
 def test_mask_tiles_align_with_strip_tiles(tmp_path):
     b, truth = make_bundle(tmp_path / "run", length_px=600, tile_px=256)
-    H.run_hfr(b, OPTS, say=lambda m: None)
+    run_hfr(b, OPTS, say=lambda m: None)
     store = StripStore.open(b)
     names = sorted(p.name for p in (b / "strip" / "tiles").glob("*.png"))
     assert names == sorted(p.name for p in (b / "hfr" / "tiles").glob("*.png"))
@@ -87,7 +88,7 @@ def test_mask_tiles_align_with_strip_tiles(tmp_path):
 def test_refinement_beats_the_coarse_detections(tmp_path):
     b, truth = make_bundle(tmp_path / "run", length_px=600)
     for variant in ("yolo", "yolo+hfr"):
-        H.run_hfr(b, H.HfrOptions(variant=variant, progress=False), say=lambda m: None)
+        run_hfr(b, HfrOptions(variant=variant, progress=False), say=lambda m: None)
         full = np.zeros((512, 768), bool)
         for p in (b / "hfr" / "tiles").glob("*.png"):
             tu, tv = int(p.stem[1:6]), int(p.stem[8:13])
@@ -100,7 +101,7 @@ def test_refinement_beats_the_coarse_detections(tmp_path):
 
 def test_empty_road_is_a_valid_empty_result(tmp_path):
     b, _ = make_bundle(tmp_path / "run", length_px=400, crack=False)
-    res = H.run_hfr(b, OPTS, say=lambda m: None)
+    res = run_hfr(b, OPTS, say=lambda m: None)
     geo, met = _load(b)
     assert res.cracks == [] and geo["features"] == [] and met["run"]["count"] == 0
     assert met["run"]["total_length_m"] == 0 and "No cracks found" in (b / "hfr" / "report.html").read_text()
@@ -115,7 +116,7 @@ def test_no_detections_file_detects_afresh(tmp_path):
         return lambda bgr: (cv2.GaussianBlur(bgr[..., 0], (0, 0), 3) < 135).astype(np.uint8) * 255
 
     msgs = []
-    res = H.run_hfr(b, OPTS, say=msgs.append, detector=detector)
+    res = run_hfr(b, OPTS, say=msgs.append, detector=detector)
     assert called == ["yolo"]
     assert any("detections.jsonl: missing" in n for n in res.notes)
     assert len(res.cracks) == 1
@@ -129,7 +130,7 @@ def test_no_detections_and_no_model_gives_empty_result_and_says_why(tmp_path):
         raise ModelError("models/crack-yolov8n-seg.onnx: missing")
 
     msgs = []
-    res = H.run_hfr(b, OPTS, say=msgs.append, detector=detector)
+    res = run_hfr(b, OPTS, say=msgs.append, detector=detector)
     assert res.cracks == [] and any("no yolo detector" in m for m in msgs)
     _, met = _load(b)
     assert met["run"]["count"] == 0 and any("no seeds" in n for n in met["notes"])
@@ -139,10 +140,10 @@ def test_empty_detections_file_and_torn_lines(tmp_path):
     b, _ = make_bundle(tmp_path / "run", length_px=500)
     text = (b / "detections.jsonl").read_text()
     (b / "detections.jsonl").write_text("not json\n" + text + '{"bbox": [1, 2')     # garbage + torn tail
-    res = H.run_hfr(b, OPTS, say=lambda m: None)
+    res = run_hfr(b, OPTS, say=lambda m: None)
     assert len(res.cracks) == 1 and any("2 unreadable line(s)" in n for n in res.notes)
     (b / "detections.jsonl").write_text("")
-    res = H.run_hfr(b, OPTS, say=lambda m: None, detector=lambda n: (lambda bgr: np.zeros(bgr.shape[:2], np.uint8)))
+    res = run_hfr(b, OPTS, say=lambda m: None, detector=lambda n: (lambda bgr: np.zeros(bgr.shape[:2], np.uint8)))
     assert any("no detections in the file" in n for n in res.notes) and res.cracks == []
 
 
@@ -153,28 +154,28 @@ def test_bundle_without_strip_or_frames_gives_clear_message_and_empty_result(tmp
     msgs = []
     # stitching what cannot be stitched is a failed run (issue 16), not an empty result
     with pytest.raises(RoverError, match="stitching failed"):
-        H.run_hfr(b, OPTS, say=msgs.append)
+        run_hfr(b, OPTS, say=msgs.append)
     assert any("no strip map yet; running `rover stitch" in m for m in msgs)
-    res = H.run_hfr(b, H.HfrOptions(stitch_if_missing=False, progress=False), say=msgs.append)
+    res = run_hfr(b, HfrOptions(stitch_if_missing=False, progress=False), say=msgs.append)
     assert any("strip.json: missing (run `rover stitch" in n for n in res.notes)
 
 
 def test_crashed_bundle_corrupt_strip_and_missing_folder(tmp_path):
     b, _ = make_bundle(tmp_path / "run", length_px=300)
     (b / "frames.csv").unlink()                                    # partial: core file gone
-    res = H.run_hfr(b, OPTS, say=lambda m: None)
+    res = run_hfr(b, OPTS, say=lambda m: None)
     assert any("partial bundle" in n for n in res.notes) and len(res.cracks) == 1
     (b / "strip" / "tiles" / "u+0001_v+0000.png").write_bytes(b"torn")   # a tile of a killed writer
-    res = H.run_hfr(b, OPTS, say=lambda m: None)
+    res = run_hfr(b, OPTS, say=lambda m: None)
     assert any("strip tile (1, 0) skipped" in n for n in res.notes)
     assert not (b / "hfr" / "tiles" / "u+0001_v+0000.png").exists() and (b / "hfr" / "tiles" / "u+0000_v+0000.png").exists()
     (b / "strip" / "strip.json").write_text("{broken")
-    res = H.run_hfr(b, OPTS, say=lambda m: None)
+    res = run_hfr(b, OPTS, say=lambda m: None)
     assert res.cracks == [] and any("unreadable strip description" in n for n in res.notes)
     with pytest.raises(BundleError, match="not a bundle folder"):
-        H.run_hfr(tmp_path / "nope", OPTS)
+        run_hfr(tmp_path / "nope", OPTS)
     with pytest.raises(RoverError, match="unknown variant"):
-        H.run_hfr(b, H.HfrOptions(variant="magic"))
+        run_hfr(b, HfrOptions(variant="magic"))
 
 
 def test_cli_exit_codes(tmp_path, capsys):
@@ -196,7 +197,7 @@ def test_simulated_bundle_without_strip_is_stitched_first(tmp_path):
     cfg = load_config(None, {"sim": {"road": {"length_m": 3.0}}, "camera": {"fps": 5.0}})
     b = render_bundle(cfg, tmp_path / "20261214T060000Z_sim01", 0.8)
     msgs = []
-    res = H.run_hfr(b, H.HfrOptions(variant="hfr-only", progress=False), say=msgs.append)
+    res = run_hfr(b, HfrOptions(variant="hfr-only", progress=False), say=msgs.append)
     assert any("running `rover stitch" in m for m in msgs)
     assert (b / "strip" / "strip.json").exists() and res.tiles > 0
     assert len(res.cracks) >= 1                       # the simulator puts a crack in the first metre
@@ -228,7 +229,7 @@ def test_stored_mask_probability_reaches_the_refinement(tmp_path):
     seed, conf, prob = src(x0 - 10, y0 - 10, np.zeros((h, w, 3), np.uint8), np.ones((h, w), bool))
     assert prob is not None and seed.any()
     assert np.allclose(prob[seed], 0.99, atol=0.005) and (prob[~seed] <= 0.6 + 0.005).all()
-    res = H.run_hfr(b, OPTS, say=lambda m: None)
+    res = run_hfr(b, OPTS, say=lambda m: None)
     assert len(res.cracks) == 1 and any("unreadable mask probability" in n for n in res.notes)
     # rover-hfr refines with it: an erosion that would prune nearly everything keeps what the
     # detector is sure of (p 0.99 >= protect_min) only when the probability reaches refine()
@@ -237,7 +238,7 @@ def test_stored_mask_probability_reaches_the_refinement(tmp_path):
     harsh.morphology.k1, harsh.morphology.k2 = 0.9, 0.99
     harsh.boundary.band_px = 0          # the erosion's protection alone (the snap re-adds edges)
     def refined_px():
-        H.run_hfr(b, OPTS, harsh, say=lambda m: None)
+        run_hfr(b, OPTS, harsh, say=lambda m: None)
         return sum(int((cv2.imread(str(p), 0) > 0).sum()) for p in (b / "hfr" / "tiles").glob("*.png"))
     (b / "detections.jsonl").write_text(with_prob)
     guarded = refined_px()
@@ -270,8 +271,8 @@ def test_nothing_is_reported_along_the_no_data_edge(tmp_path):
         store.set_mapping(RunMapping.uniform(1.0, 1.0, w))
         store.write_region(0, 0, cv2.cvtColor(np.clip(g, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR), valid)
     seeds = lambda name: (lambda bgr: ((cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) < 110) * 255).astype(np.uint8))
-    opts = H.HfrOptions(variant="yolo", progress=False)
-    H.run_hfr(b, opts, say=lambda m: None, detector=seeds)
+    opts = HfrOptions(variant="yolo", progress=False)
+    run_hfr(b, opts, say=lambda m: None, detector=seeds)
     store = StripStore.open(b)
     T = store.tile_px
     out = np.zeros((h, w), bool)
@@ -282,20 +283,20 @@ def test_nothing_is_reported_along_the_no_data_edge(tmp_path):
     assert not out[:64].any()                         # the edge line (within 4 mm) is gone
     assert (out & truth).sum() > 0.5 * truth[64:].sum()   # the real crack is kept
     opts.edge_mm = 0                                  # switched off, the edge line comes back
-    H.run_hfr(b, opts, say=lambda m: None, detector=seeds)
+    run_hfr(b, opts, say=lambda m: None, detector=seeds)
     m = cv2.imread(str(b / "hfr" / "tiles" / "u+0000_v+0000.png"), 0) > 0
     assert m[60:64].any()
 
 
 def test_short_unsure_cracks_are_listed_but_not_confirmed(tmp_path):
     b, _ = make_bundle(tmp_path / "run", length_px=500)
-    res = H.run_hfr(b, OPTS, say=lambda m: None)
+    res = run_hfr(b, OPTS, say=lambda m: None)
     geo, met = _load(b)
     assert met["run"]["count_confirmed"] == met["run"]["count"] == 1      # one long crack
     assert met["cracks"][0]["confirmed"] is True
     # the same crack, judged a speck: shorter than speck_mm and less sure than speck_confidence
-    opts = H.HfrOptions(**{**OPTS.__dict__, "speck_mm": 10_000.0, "speck_confidence": 1.01})
-    H.run_hfr(b, opts, say=lambda m: None)
+    opts = HfrOptions(**{**OPTS.__dict__, "speck_mm": 10_000.0, "speck_confidence": 1.01})
+    run_hfr(b, opts, say=lambda m: None)
     geo, met = _load(b)
     # still listed, but not counted (survey.crack_rule.specks_apart): a speck is no crack under the rule
     assert met["run"]["count"] == 0 and met["run"]["count_confirmed"] == 0 and len(met["cracks"]) == 1

@@ -8,9 +8,11 @@ import pytest
 
 from drivers.sim.offline import main, render_bundle
 from drivers.sim.truth import FRAME_COLS, load_truth
-from rover.bundle import BundleReader, check_bundle
+from core.bundle import BundleReader
+from rover.bundle_check import check_bundle
 from core.config import load_config
 from core.errors import BundleError, ConfigError
+from vision.camera_model import CameraModel
 
 OVER = {"camera": {"width": 256, "height": 192, "fps": 10.0},
         "sim": {"road": {"length_m": 6.0, "width_m": 1.6, "resolution_mm": 2.0, "seed": 11},
@@ -31,7 +33,7 @@ def test_bundle_is_readable_by_the_bundle_reader(bundle):
     assert set(np.diff([f.t_ns for f in frames])) == {100_000_000}
     img = rd.read_image(frames[5])
     assert img.shape == (192, 256, 3)
-    cam = rd.camera()
+    cam = CameraModel.load(rd.camera_yaml)
     assert (cam.width, cam.height, cam.tilt_deg, cam.height_m) == (256, 192, 30.0, 0.6)
     assert np.abs(cam.dist).sum() > 0                   # a real, distorted lens
     assert check_bundle(bundle) == []                   # closed with a manifest, like a daemon run

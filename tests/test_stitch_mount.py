@@ -322,7 +322,7 @@ def test_the_gate_switches_the_fine_link_off_at_few_frames_per_keyframe(drives):
 def test_frames_between_keyframes_are_not_hoarded(vibrating, tmp_path):
     """A stop holds the keyframe for many frames: the frames kept for cross links stay bounded by the
     adjustment window, and none are kept when cross links are off."""
-    from rover.bundle import BundleReader
+    from core.bundle import BundleReader
     from vision.stitch import Stitcher
     rd = BundleReader(vibrating)
     rec = rd.frames()[40]
@@ -331,7 +331,7 @@ def test_frames_between_keyframes_are_not_hoarded(vibrating, tmp_path):
     for links, most in ((0, 0), (2, window)):
         cfg = RoverConfig().vision.stitch
         cfg.cross_links = links
-        with Stitcher(cfg, rd.camera(), tmp_path / f"x{links}") as st:
+        with Stitcher(cfg, CameraModel.load(rd.camera_yaml), tmp_path / f"x{links}") as st:
             for k in range(window + 10):             # standing still: the same view, the same odometry
                 st.add(k, rec.t_ns + k * 100_000_000, img, 1.0)
             assert len(st._between) == most

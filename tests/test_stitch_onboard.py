@@ -6,12 +6,13 @@ import numpy as np
 import pytest
 
 from drivers.base import Frame, Odometry, Pose
-from rover.bundle import BundleReader
+from core.bundle import BundleReader
 from core.config import RoverConfig
 from core.errors import VisionError
 from vision.cli import odometry_at
 from vision.onboard import OnboardVision
 from vision.strip_store import StripStore
+from vision.camera_model import CameraModel
 
 
 @pytest.fixture(scope="module")
@@ -42,12 +43,12 @@ def _feed(vision, bundle, blank_at=None):
         vision.process(Frame(rec.index, rec.t_ns, img, 2000, 2.0),
                        Odometry(rec.t_ns - 20_000_000, 0.5, float(odo[k]) - 0.5 * 0.02),
                        Pose(rec.t_ns, 0.0, 0.0, 0.0, 30.0))
-    return rd.camera(), len(frames)
+    return CameraModel.load(rd.camera_yaml), len(frames)
 
 
 def test_strip_built_and_stretches_handed_over(sim_bundle, tmp_path):
     events, stretches = [], []
-    cam = BundleReader(sim_bundle).camera()
+    cam = CameraModel.load(BundleReader(sim_bundle).camera_yaml)
     with OnboardVision(_cfg(stretch_px=256, flush_every=5), tmp_path, cam, events.append, lambda m: None,
                        on_stretch=stretches.append) as vis:
         _, n = _feed(vis, sim_bundle, blank_at=8)
@@ -90,7 +91,7 @@ def test_debug_hooks_see_each_stage(sim_bundle, tmp_path):
     from vision.stitch import Stitcher
     rd = BundleReader(sim_bundle)
     seen = []
-    with Stitcher(_cfg().vision.stitch, rd.camera(), tmp_path,
+    with Stitcher(_cfg().vision.stitch, CameraModel.load(rd.camera_yaml), tmp_path,
                   debug=lambda stage, idx, img: seen.append((stage, idx, img.shape))) as st:
         rec = rd.frames()[0]
         st.add(rec.index, rec.t_ns, rd.read_image(rec), 0.0)

@@ -219,7 +219,8 @@ def test_many_frames_lost_upstream_still_registered(bundle):
 
 
 def test_restitching_a_closed_bundle_keeps_its_manifest_sound(bundle):
-    from rover.bundle import check_bundle, write_manifest
+    from core.bundle import write_manifest
+    from rover.bundle_check import check_bundle
     stitch_bundle(bundle)
     write_manifest(bundle, {"vehicle": "rover01"})
     assert check_bundle(bundle) == []

@@ -5,7 +5,7 @@ import json
 import subprocess
 import sys
 
-from rover.bundle import check_bundle
+from rover.bundle_check import check_bundle
 from rover.bundle_lock import BundleLock
 from rover.upload.client import BundleUploader
 from rover.upload.state import load_state

@@ -16,7 +16,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rover.bundle import check_bundle, write_manifest
+from core.bundle import write_manifest
+from rover.bundle_check import check_bundle
 from vision.camera_model import CameraModel
 
 REPO = Path(__file__).resolve().parents[1]

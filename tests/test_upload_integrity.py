@@ -14,7 +14,8 @@ import threading
 
 import pytest
 
-from rover.bundle import check_bundle, sha256_file
+from core.bundle import sha256_file
+from rover.bundle_check import check_bundle
 from core.errors import AuthError, UploadError
 from rover.upload.client import BundleUploader
 from rover.upload.state import load_state

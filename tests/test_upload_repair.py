@@ -2,7 +2,7 @@
 item 5): before, such a bundle was skipped as 'still being written' forever."""
 from __future__ import annotations
 
-from rover.bundle import check_bundle
+from rover.bundle_check import check_bundle
 from rover.upload.state import load_state
 from test_upload_cli import _cli
 from test_upload_harness import IngestProcess, make_bundle, write_token_file, write_tokens

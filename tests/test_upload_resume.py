@@ -14,7 +14,8 @@ import time
 
 import pytest
 
-from rover.bundle import check_bundle, sha256_file
+from core.bundle import sha256_file
+from rover.bundle_check import check_bundle
 from rover.upload.client import BundleUploader
 from rover.upload.state import load_state
 from test_upload_harness import (REPO, TOKENS, IngestProcess, get_json, make_bundle, write_token_file,

@@ -13,26 +13,14 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Callable
 
 from core.errors import RoverError
 from vision.backend.pipeline import (VARIANTS, OUT_DIR, HfrOptions, HfrResult, cracks_geojson,  # noqa: F401
-                                     metrics_json)
-from vision.backend import pipeline as _pipeline
+                                     metrics_json, run_hfr)
 from vision.backend.lock import BUSY_EXIT, BundleBusyError
 from vision.hfr.refine import HfrConfig, load_hfr_config
 from vision.survey.config import load_survey_config
 from vision.survey.tabulate import summary_paragraph
-
-
-def run_hfr(bundle: str | Path, opts: HfrOptions | None = None, cfg: HfrConfig | None = None,
-            say: Callable[[str], None] = print,
-            detector: Callable[[str], Callable] | None = None, engine=None) -> HfrResult:
-    """Refine the whole strip of ``bundle`` and write ``bundle/hfr/`` with its report.html
-    (vision.backend.pipeline.run_hfr with this package's report writer; ``engine``: None = local,
-    or a vision.backend.ray_engine.RayEngine)."""
-    from tools.report import gather_facts, write_report
-    return _pipeline.run_hfr(bundle, opts, cfg, say, detector, report=(gather_facts, write_report), engine=engine)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,7 +17,7 @@ from urllib.parse import urljoin
 
 import aiohttp
 
-from rover.bundle import MANIFEST
+from core.bundle import MANIFEST
 from rover.bundle_repair import repair_if_abandoned
 from core.errors import RoverError, UploadError
 from rover.upload.client import BundleUploader

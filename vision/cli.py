@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import BundleError, RoverError, VisionError
+from vision.camera_model import CameraModel
 
 
 def odometry_at(speed: np.ndarray, t_ns: np.ndarray) -> np.ndarray:
@@ -49,13 +50,13 @@ def stitch_bundle(bundle: str | Path, cfg=None, progress: bool = False, debug=No
     The new strip is built beside the old one (``.strip.new``) and swapped in only when
     complete, so a failure never loses a strip already there.
     """
-    from rover.bundle import BundleReader
+    from core.bundle import BundleReader
     from core.config import load_config
     from vision.stitch import Stitcher
 
     root = Path(bundle)
     rd = BundleReader(root)
-    camera = rd.camera()
+    camera = CameraModel.load(rd.camera_yaml)
     frames = rd.frames()
     if not frames:
         raise BundleError(f"{root / 'frames.csv'}: no frames")
@@ -109,7 +110,7 @@ def _refresh_manifest_strip(root: Path) -> None:
     Other entries are not re-hashed, so a damaged frame still shows in `rover bundle check`.
     """
     import json
-    from rover.bundle import MANIFEST, content_files, sha256_file
+    from core.bundle import MANIFEST, content_files, sha256_file
     from core.fileio import write_atomic
     p = root / MANIFEST
     if not p.is_file():

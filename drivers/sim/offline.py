@@ -25,9 +25,9 @@ import numpy as np
 
 from drivers.camera_sim import SimCamera
 from drivers.sim.vehicle import SimVehicle
-from rover.bundle import write_manifest
+from core.bundle import write_manifest
 from core.config import RoverConfig, load_config
-from rover.session import utc_iso, utc_now
+from core.clock import utc_iso, utc_now
 from core.errors import BundleError, ConfigError, RoverError
 
 ODOMETRY_HZ = 20.0

@@ -15,7 +15,7 @@ import logging
 import time
 from dataclasses import dataclass
 
-from rover.bundle import FORMAT_NAME, MANIFEST, UNHASHED
+from core.bundle import FORMAT_NAME, MANIFEST, UNHASHED
 from rover.upload import commitwork as work
 from rover.upload.partial import PartialStore, Refused, _hash_file
 from rover.upload.tus import SAFE_PATH, check_relative_path

@@ -20,9 +20,9 @@ from urllib.parse import urljoin, urlsplit
 
 import aiohttp
 
-from rover.bundle import MANIFEST
+from core.bundle import MANIFEST
 from core.errors import AuthError, BundleError, UploadError
-from rover.safepath import open_in
+from core.safepath import open_in
 from rover.upload.local import manifest_files
 from rover.upload import tus
 from rover.upload.state import FileState, UploadState, adopt_server_listing, load_state, save_state, utc_now

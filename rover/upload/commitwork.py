@@ -23,7 +23,7 @@ import uuid
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
-from rover.bundle import MANIFEST
+from core.bundle import MANIFEST
 from rover.upload.tus import SAFE_PATH
 
 DATA = "data"

@@ -6,9 +6,9 @@ import json
 import os
 from pathlib import Path
 
-from rover.bundle import MANIFEST
+from core.bundle import MANIFEST
 from core.errors import BundleError, UploadError
-from rover.safepath import read_in, size_in, unlink_in
+from core.safepath import read_in, size_in, unlink_in
 from rover.upload.state import UploadState
 from rover.upload.tus import check_relative_path
 

@@ -25,7 +25,7 @@ from typing import AsyncIterator
 
 from aiohttp import web
 
-from rover.bundle import MANIFEST
+from core.bundle import MANIFEST
 from core.configschema import opt
 from core.errors import DiskFullError, ProtocolError
 from rover.upload import tus

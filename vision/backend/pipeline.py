@@ -4,8 +4,8 @@ tiles (vision.hfr.crack_index), measure and write ``BUNDLE/hfr/``: mask tiles al
 tiles, ``cracks.geojson``, ``metrics.json`` and ``report.html``. The new folder is built aside and
 swapped in at the end, so a failed run never destroys an earlier result.
 
-Moved here from tools/hfr.py (which keeps the command line) so the engines (vision.backend.engines)
-can run the same steps; the report writer is passed in (``report``) because it lives in tools/.
+tools/hfr.py keeps only the command line; the engines (vision.backend.engine, ray_engine) run step 3,
+and the report is vision.report's.
 """
 from __future__ import annotations
 
@@ -31,6 +31,7 @@ from vision.hfr.crack_index import Crack, CrackIndex
 from vision.hfr.refine import HfrConfig, load_hfr_config, refine
 from vision.no_data import inner, reflect_no_data
 from vision.refine_variants import VARIANT_PLAN
+from vision.report.inspection import gather_facts, write_report
 from vision.survey.config import SurveyConfig
 from vision.survey.export import crack_polygon, geojson_geometry
 from vision.survey.sections import Coverage, section_edges
@@ -166,8 +167,7 @@ class RunPlan:
         return TileStep(self.cfg, VARIANT_PLAN.get(self.opts.variant, (None, None))[1], self.opts.edge_mm / self.mm)
 
 
-def open_run(bundle: str | Path, opts: HfrOptions, cfg: HfrConfig, say: Callable[[str], None],
-             gather_facts: Callable) -> RunPlan:
+def open_run(bundle: str | Path, opts: HfrOptions, cfg: HfrConfig, say: Callable[[str], None]) -> RunPlan:
     """Step 1: check the inputs, open the strip (stitching it first if needed), set up the join."""
     if opts.variant not in VARIANTS:
         raise RoverError(f"unknown variant {opts.variant!r} (known: {', '.join(VARIANTS)})")
@@ -241,7 +241,7 @@ def join_tile(plan: RunPlan, job: TileJob, out: TileOut) -> None:
     plan.n_tiles += 1
 
 
-def finish_run(plan: RunPlan, write_report: Callable) -> HfrResult:
+def finish_run(plan: RunPlan) -> HfrResult:
     """Step 5: measure the joined cracks, write geojson, metrics and report, swap the folder in."""
     opts, cfg, mm, store, work = plan.opts, plan.cfg, plan.mm, plan.store, plan.work
     from vision.survey.tabulate import tabulate
@@ -285,18 +285,16 @@ def finish_run(plan: RunPlan, write_report: Callable) -> HfrResult:
 
 def run_hfr(bundle: str | Path, opts: HfrOptions | None = None, cfg: HfrConfig | None = None,
             say: Callable[[str], None] = print,
-            detector: Callable[[str], Callable] | None = None,
-            report: tuple[Callable, Callable] | None = None, engine=None) -> HfrResult:
+            detector: Callable[[str], Callable] | None = None, engine=None) -> HfrResult:
     """Refine the whole strip of ``bundle`` and write ``bundle/hfr/``. ``engine`` runs step 3 (seed
     and refine each tile): None = in this process (vision.backend.engine.LocalEngine); the other
     steps run here whatever the engine, so every engine writes the same files."""
     from vision.backend.engine import LocalEngine
-    gather_facts, write_report = report or _no_report()
     opts = opts or HfrOptions()
     cfg = cfg or load_hfr_config()
     # one run per bundle at a time, taken before anything of a running one is touched
     with BundleLock(bundle) if Path(bundle).is_dir() else contextlib.nullcontext():
-        plan = open_run(bundle, opts, cfg, say, gather_facts)
+        plan = open_run(bundle, opts, cfg, say)
         try:
             if plan.keys:
                 engine = engine or LocalEngine()
@@ -310,7 +308,7 @@ def run_hfr(bundle: str | Path, opts: HfrOptions | None = None, cfg: HfrConfig |
                 finally:
                     bar.close()
                     engine.close_seeds()
-            return finish_run(plan, write_report)
+            return finish_run(plan)
         except BaseException:
             shutil.rmtree(plan.work, ignore_errors=True)      # nothing half-written is left behind
             raise
@@ -416,11 +414,3 @@ def metrics_json(summary: M.RunSummary, geo: dict, mm_per_px: float, meta: dict)
     run["total_length_confirmed_m"] = round(sum(c["length_m"] for c in sure), 4)
     return {"format": "rover-hfr-metrics", "version": 1, **meta, "run": run, "cracks": per}
 
-
-def _no_report():
-    def gather(bundle, notes):
-        return {}
-
-    def write(path, *args, **kw):
-        return None
-    return gather, write

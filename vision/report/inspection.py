@@ -26,7 +26,7 @@ COLOURS = ("#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e
 
 def gather_facts(bundle: Path, notes: list[str]) -> dict:
     """Date, vehicle, distance, frames, flagged seams; each unreadable item becomes a note."""
-    from rover.bundle import BundleReader
+    from core.bundle import BundleReader
     facts: dict = {"bundle": bundle.name, "date": None, "vehicle": None, "distance_m": None,
                    "frames": None, "flagged_seams": None, "stop_reason": None}
     try:
@@ -134,7 +134,7 @@ def write_report(path: Path, facts: dict, met: dict, geo: dict, preview: np.ndar
                  ("Stop reason", facts.get("stop_reason")), ("Variant", met.get("variant")), ("Seeds", met.get("seeds")),
                  ("Strip resolution", f"{mm_per_px:g} mm/px"), ("Tiles refined", met.get("tiles"))]
     start_m = float(to_run(np.array([[origin[0], 0.0]]))[0, 0]) if rows else 0.0
-    from tools.report_survey import CRACK_COLUMNS, SORT_SCRIPT, sortable_table, survey_html
+    from vision.report.survey import CRACK_COLUMNS, SORT_SCRIPT, sortable_table, survey_html
     survey = survey_html(met, geo)
     table = "\n".join(
         f"<tr><td>{c['id']}</td><td>{c['chainage_start_m']:.3f}</td><td>{c['chainage_end_m']:.3f}</td>"
