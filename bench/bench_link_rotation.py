@@ -22,7 +22,6 @@ import math
 from pathlib import Path
 
 import numpy as np
-from vision.camera_model import CameraModel
 
 
 def link_errors(bundle: Path, out: Path, track_px: int = 25) -> np.ndarray:
@@ -32,6 +31,7 @@ def link_errors(bundle: Path, out: Path, track_px: int = 25) -> np.ndarray:
     cv2.setNumThreads(1)
     from drivers.sim.truth import load_truth
     from core.bundle import BundleReader
+    from vision.camera_model import CameraModel
     from core.config import RoverConfig
     from vision.cli import odometry_at
     from vision.mount import keystone_free_link

@@ -28,7 +28,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from vision.camera_model import CameraModel
 
 
 def bundle_for(work: Path, distance_m: float) -> Path:
@@ -71,6 +70,7 @@ def measure_ours(bundle: Path, localise: bool) -> dict:
     cv2.setNumThreads(1)
     from drivers.sim.truth import load_truth
     from core.bundle import BundleReader
+    from vision.camera_model import CameraModel
     from core.config import RoverConfig
     from vision.cli import odometry_at
     from vision.register import apply_h
@@ -157,6 +157,7 @@ def measure_peer(bundle: Path, distance_m: float, mode: str) -> dict:
     cv2.setNumThreads(1)
     from drivers.sim.truth import load_truth
     from core.bundle import BundleReader
+    from vision.camera_model import CameraModel
     from core.config import RoverConfig
     from vision.rectify import Rectifier
     rd = BundleReader(bundle)
@@ -234,6 +235,7 @@ def measure_conditions(bundle: Path, out_name: str = "bench_strip", new_chain: b
     cv2.setNumThreads(1)
     from drivers.sim.truth import load_truth
     from core.bundle import BundleReader
+    from vision.camera_model import CameraModel
     from core.config import RoverConfig
     from vision.cli import odometry_at
     from vision.stitch import Stitcher

@@ -17,6 +17,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
+from core.bundle import BundleReader
 from core.errors import BundleError, RoverError
 
 ROW_PX = 1600           # preview rows: at most this wide
@@ -26,7 +27,6 @@ COLOURS = ("#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e
 
 def gather_facts(bundle: Path, notes: list[str]) -> dict:
     """Date, vehicle, distance, frames, flagged seams; each unreadable item becomes a note."""
-    from core.bundle import BundleReader
     facts: dict = {"bundle": bundle.name, "date": None, "vehicle": None, "distance_m": None,
                    "frames": None, "flagged_seams": None, "stop_reason": None}
     try:
