@@ -108,6 +108,7 @@ vision:
     edge_mm: 4.0  # nothing is reported this close to the strip's no-data edge (it reads as a crack) (range [0.0, 1000.0])
     threads: 1  # onnxruntime intra-op threads of the on-board detector (range [1, 16])
     queue_size: 4  # strip stretches waiting for the detector before new ones are dropped (range [1, 100])
+    multiscale: false  # decode at the scales the model's decode settings were fitted for (several passes per stretch, their mask probabilities averaged: vision.multiscale); false = one pass, as a Pi can afford while driving
 
 sim:
   road:

@@ -185,6 +185,9 @@ class DetectConfig:
     edge_mm: float = opt(4.0, min=0.0, max=1000.0, help="nothing is reported this close to the strip's no-data edge (it reads as a crack)")
     threads: int = opt(1, min=1, max=16, help="onnxruntime intra-op threads of the on-board detector")
     queue_size: int = opt(4, min=1, max=100, help="strip stretches waiting for the detector before new ones are dropped")
+    multiscale: bool = opt(False, help="decode at the scales the model's decode settings were fitted for (several "
+                                       "passes per stretch, their mask probabilities averaged: vision.multiscale); "
+                                       "false = one pass, as a Pi can afford while driving")
 
 
 @dataclass

@@ -29,9 +29,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from drivers.sim.road import remove_crack
 from core.errors import ModelError, RoverError
 from vision.datasplit import labelled_pairs, load_split
+from vision.decode_fit import WIDTH_WEIGHT, fit_scales, objective, training_photos
 from vision.model_files import resolve_model
 from vision.scoring import Counts, read_pair
 from vision.metrics import within_px
@@ -43,36 +43,6 @@ from vision.yolo_seg import Instance, YoloSegModel, instances_to_mask
 
 CRACK_SHARE = 0.5       # an instance is a crack when this share of its mask is near a labelled crack
 NEAR_PX = 2.0
-
-
-WIDTH_WEIGHT = 0.5       # objective cost of a relative width error (0.2 costs 0.1 F1)
-
-
-def training_photos(split_path: Path, datasets: list[str] | None = None, data: Path | None = None,
-                    max_photos: int = 0) -> dict[str, list]:
-    """Per dataset: (photo, label) of its training part plus the painted-out copies; ``data`` is
-    the folder of a split file's only dataset when it names none (the first format)."""
-    splits = load_split(split_path)
-    if data is not None and len(splits) != 1:
-        raise RoverError(f"{split_path}: --data is for a split of one dataset; this one has {', '.join(splits)}")
-    out = {}
-    for name, split in splits.items():
-        if datasets and name not in datasets:
-            continue
-        pairs = labelled_pairs(split, "train", data)
-        if 0 < max_photos < len(pairs):     # a seeded sample of the training photos, same each run
-            pick = np.random.default_rng(0).choice(len(pairs), size=max_photos, replace=False)
-            pairs = [pairs[int(i)] for i in sorted(pick)]
-        photos = [read_pair(i, m) for i, m in pairs]
-        photos += [(remove_crack(img, truth), np.zeros_like(truth)) for img, truth in list(photos)]
-        out[name] = photos
-    if not out:
-        raise RoverError(f"{split_path}: none of the datasets {datasets} (has {', '.join(splits)})")
-    return out
-
-
-def objective(m: dict) -> float:
-    return (m["f1"] + m["f1_tol2"]) / 2 - WIDTH_WEIGHT * abs(m.get("width_error", 0.0))
 
 
 RAW_FLOOR = 0.01         # raw score of the weakest instance the Platt fit sees
@@ -207,6 +177,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--floor", type=float, default=MIN_CONFIDENCE, help="calibrated confidence floor")
     ap.add_argument("--photometric", choices=PHOTOMETRIC_MODES, default="clamp",
                     help="the detector's input normalisation fitted with the settings (vision.photometric)")
+    ap.add_argument("--scales", default="",
+                    help="fit the multi-scale decode instead (vision.multiscale): semicolon-separated scale sets, "
+                         "e.g. '1;1,1.333;1,1.5', each scored at every --mask-thresholds on the training photos; "
+                         "the best set and threshold are written into the model's existing decode settings")
     ap.add_argument("--photometric-only", action="store_true",
                     help="only fit the input normalisation's targets on the training photos and add them to "
                          "the model's existing decode settings (score calibration and mask threshold kept)")
@@ -220,6 +194,17 @@ def main(argv: list[str] | None = None) -> int:
             print(f"calibrate_detector: {path}: " + ("no photometric normalisation" if p is None else
                   f"photometric targets median luma {p.median_luma:.1f}, luma spread {p.std_luma:.2f}"
                   + (f", ranges {p.median_luma_range} / {p.std_luma_range}" if p.median_luma_range else "")))
+            return 0
+        if args.scales:
+            try:
+                sets = [[float(x) for x in part.split(",")] for part in args.scales.split(";") if part.strip()]
+            except ValueError:
+                raise RoverError(f"--scales {args.scales!r}: expected e.g. '1;1,1.333'") from None
+            s, _ = fit_scales(model, args.split, sets, [float(x) for x in args.mask_thresholds.split(",")], args.floor,
+                              [d for d in args.datasets.split(",") if d] or None, args.data, args.max_photos)
+            path = save_decode_settings(model, s)
+            print(f"wrote {path}: scales {s.scales}, their mask threshold {s.scales_mask_threshold}")
+            print(json.dumps(dataclasses.asdict(s)))
             return 0
         s = calibrate(model, args.split, [float(x) for x in args.mask_thresholds.split(",")], args.floor,
                       [d for d in args.datasets.split(",") if d] or None, args.data, max_photos=args.max_photos,

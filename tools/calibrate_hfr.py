@@ -57,6 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--width-weight", type=float, default=0.0,
                     help="weight of each dataset's |mean width error| in the objective (0 = F1 alone, as before session 14)")
     ap.add_argument("--base", type=Path, default=None, help="other parameters (default: the shipped file)")
+    ap.add_argument("--model", type=Path, default=None,
+                    help="the detector ONNX file of --seeds yolo, with its decode settings (default: the shipped one)")
     ap.add_argument("--out", type=Path, default=CALIBRATED)
     a = ap.parse_args(argv)
     try:
@@ -80,9 +82,10 @@ def main(argv: list[str] | None = None) -> int:
                                  snap_grid=_snaps(a.snap) if a.snap else None,
                                  snap_wide_grid=_floats(a.snap_wide) if a.snap_wide else None,
                                  snap_band_grid=[int(v) for v in _floats(a.snap_band)] if a.snap_band else None,
-                                 width_weight=a.width_weight)
+                                 width_weight=a.width_weight, model=a.model)
         info = {"date": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"), "data": str(a.data or "every dataset of the split"),
                 "split": str(a.split), "training_images": n_train, "seeds": a.seeds,
+                **({"model": str(a.model)} if a.model is not None else {}),
                 "grid_k1": a.k1, "grid_k2": a.k2,
                 "grid_max_entropy_bits": a.max_entropy or base.morphology.max_entropy_bits,
                 "grid_seed_min_area_px": a.seed_min_area or base.seeds.min_area_px,

@@ -48,7 +48,7 @@ class DetectWorker:
         self.notify = notify
         # the mask probability goes into the bundle too: the offline refinement decides with it
         model = YoloSegModel(cfg.model, confidence=cfg.confidence, threads=cfg.threads, keep_probability=True)
-        self.detector = TiledDetector(model, min_confidence=cfg.confidence)
+        self.detector = TiledDetector(model, min_confidence=cfg.confidence, scales=None if cfg.multiscale else [1.0])
         self._queue: queue.Queue = queue.Queue(maxsize=cfg.queue_size)
         self._stop = threading.Event()
         self._lock = threading.Lock()

@@ -34,6 +34,11 @@ class DecodeSettings:
     fitted_on: dict = field(default_factory=dict)   # what the fit saw, for the model card
     # the training photos' colour, exposure and contrast targets (vision.photometric); None = off
     photometric: dict | None = None
+    # a decode that can afford several passes sees the photo at each of these scales and
+    # thresholds the passes' mean mask probability at scales_mask_threshold, fitted for them
+    # (vision.multiscale); one pass (the on-board detector) keeps mask_threshold
+    scales: list[float] = field(default_factory=lambda: [1.0])
+    scales_mask_threshold: float | None = None
 
     def calibrate(self, scores: np.ndarray) -> np.ndarray:
         s = np.clip(np.asarray(scores, np.float64), 1e-6, 1 - 1e-6)
@@ -73,6 +78,10 @@ def load_decode_settings(model_path: str | Path) -> DecodeSettings | None:
         if s.photometric is not None:
             from vision.photometric import PhotometricParams
             PhotometricParams.from_dict(s.photometric)
+        from vision.multiscale import check_scales
+        s.scales = list(check_scales(s.scales))
+        if s.scales_mask_threshold is not None and not (0.0 < s.scales_mask_threshold < 1.0):
+            raise ValueError(f"scales_mask_threshold {s.scales_mask_threshold} must be in (0, 1)")
     except (OSError, ValueError, TypeError, VisionError) as e:
         raise ModelError(f"{p}: unreadable decode settings: {e}") from e
     actual = file_sha256(model_path)

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from vision.crack_joining import UnionFind
+from vision.multiscale import check_scales, combine_passes, rescale_instance, resize_for_pass
 from vision.yolo_seg import Instance, YoloSegModel
 
 MIN_CONFIDENCE = 0.3
@@ -132,13 +133,33 @@ def _aggregate(members: list[Seen]) -> Instance | None:
 
 
 class TiledDetector:
-    """Runs a YoloSegModel over inputs of any size: one pass when it fits, overlapping tiles otherwise."""
+    """Runs a YoloSegModel over inputs of any size: one pass when it fits, overlapping tiles otherwise;
+    and once per scale when the model's decode settings ask for more than one (vision.multiscale)."""
 
     def __init__(self, model: YoloSegModel, overlap_frac: float = 0.25,
-                 min_confidence: float = MIN_CONFIDENCE):
+                 min_confidence: float = MIN_CONFIDENCE, scales=None, scales_mask_threshold: float | None = None):
+        """``scales`` None = the model's decode settings' (one pass at 1.0 without settings), [1.0] =
+        one pass at the model's mask threshold; ``scales_mask_threshold``: the threshold of the passes'
+        mean probability, None = the decode settings' for their scales (else the model's)."""
         self.model = model
         self.overlap_frac = overlap_frac
         self.min_confidence = min_confidence
+        decode = getattr(model, "decode", None)
+        if scales is None:
+            scales = decode.scales if decode is not None else (1.0,)
+        self.scales = check_scales(scales)
+        if scales_mask_threshold is None:
+            fitted = decode is not None and tuple(decode.scales) == self.scales
+            scales_mask_threshold = decode.scales_mask_threshold if fitted else None
+        self.scales_mask_threshold = scales_mask_threshold or model.mask_threshold
+        # the passes are averaged on their mask probability; the caller's choice is kept for the output
+        self.keep_probability = bool(getattr(model, "keep_probability", False))
+        if self.multiscale:
+            model.keep_probability = True
+
+    @property
+    def multiscale(self) -> bool:
+        return self.scales != (1.0,)
 
     def close(self) -> None:
         self.model.close()
@@ -149,12 +170,13 @@ class TiledDetector:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def detect_seen(self, image_bgr: np.ndarray, valid: np.ndarray | None = None) -> list[Seen]:
+    def detect_seen(self, image_bgr: np.ndarray, valid: np.ndarray | None = None,
+                    one_pass_up_to: float = 1.25) -> list[Seen]:
         """Raw per-tile instances in image pixels (tiles with no valid pixel are skipped)."""
         h, w = image_bgr.shape[:2]
         tw, th = self.model.input_size
         # a frame a little larger than the model is still one pass (the letterbox downsizes it)
-        if w <= tw * 1.25 and h <= th * 1.25:
+        if w <= tw * one_pass_up_to and h <= th * one_pass_up_to:
             return [Seen(i, (0, 0, w, h)) for i in self.model.predict(image_bgr, valid)]
         out = []
         for y in tile_origins(h, th, int(th * self.overlap_frac)):
@@ -169,4 +191,38 @@ class TiledDetector:
 
     def detect(self, image_bgr: np.ndarray, valid: np.ndarray | None = None) -> list[Instance]:
         """Merged instances (one per physical crack) in image pixels."""
-        return merge_instances(self.detect_seen(image_bgr, valid), self.min_confidence)
+        if not self.multiscale:
+            return merge_instances(self.detect_seen(image_bgr, valid), self.min_confidence)
+        return self.decode_passes(self.pass_seen(image_bgr, valid), image_bgr.shape[:2], self.scales_mask_threshold)
+
+    def pass_seen(self, image_bgr: np.ndarray, valid: np.ndarray | None = None) -> list[tuple[float, list[Seen]]]:
+        """Per scale: the raw per-tile instances in that pass's pixels."""
+        out = []
+        for s in self.scales:
+            if s == 1.0:
+                out.append((s, self.detect_seen(image_bgr, valid)))
+            else:
+                img, v = resize_for_pass(image_bgr, valid, s)
+                # a pass scaled up is tiled at the model's size: a letterbox would scale it back down
+                out.append((s, self.detect_seen(img, v, one_pass_up_to=1.0)))
+        return out
+
+    def decode_passes(self, passes: list[tuple[float, list[Seen]]], shape: tuple[int, int],
+                      threshold: float) -> list[Instance]:
+        """The instances of :meth:`pass_seen`'s passes at mask threshold ``threshold`` (which may
+        differ from the model's, to fit it: the masks are re-drawn from the probability)."""
+        if [s for s, _ in passes] == [1.0]:
+            seen = passes[0][1]
+            if threshold != self.model.mask_threshold:
+                seen = [Seen(Instance(x.instance.box, x.instance.probability > threshold, x.instance.confidence,
+                                      x.instance.class_id, x.instance.probability), x.window) for x in seen]
+            return merge_instances(seen, self.min_confidence)
+        per_pass = []
+        for s, seen in passes:
+            insts = (rescale_instance(x.instance, s, shape, threshold) for x in seen
+                     if x.instance.confidence >= self.min_confidence)
+            per_pass.append([i for i in insts if i is not None])
+        out = combine_passes(per_pass, threshold, min_confidence=self.min_confidence)
+        if not self.keep_probability:
+            out = [Instance(i.box, i.mask, i.confidence, i.class_id) for i in out]
+        return out

@@ -74,14 +74,15 @@ def coarse_truth_seed(img: np.ndarray, truth: np.ndarray, rng: np.random.Generat
     return seed
 
 
-def seed_function(kind: str, params=None):
+def seed_function(kind: str, params=None, model=None):
     """``(img, truth) -> (bool seed, mask probability or None)`` for the named seeds (``params``:
-    stage 1's SeedParams, default the shipped file's)."""
+    stage 1's SeedParams, default the shipped file's; ``model``: the YOLO seeds' ONNX file, default
+    the shipped one)."""
     if kind == "coarse-truth":
         rng = np.random.default_rng(0)
         return lambda img, truth: (coarse_truth_seed(img, truth, rng), None)
     from vision.refine_variants import seed_detector, split_seeds
-    det = seed_detector(kind, params)
+    det = seed_detector(kind, params, model)
     return lambda img, truth: split_seeds(det(img))
 
 
@@ -106,11 +107,12 @@ def calibrate_sets(sets: dict[str, list], seeds: str, base: HfrConfig,
                    protect_grid: list[float] | None = None, seed_area_grid: list[int] | None = None,
                    grow_grid: list[int] | None = None, snap_grid: list[float | None] | None = None,
                    snap_wide_grid: list[float] | None = None, snap_band_grid: list[int] | None = None,
-                   width_weight: float = 0.0) -> tuple[HfrConfig, dict]:
+                   width_weight: float = 0.0, model=None) -> tuple[HfrConfig, dict]:
     """As calibrate, on several sets of (photo, label) pairs: the objective (module docstring) is
     computed per set and averaged. ``snap_grid``: boundary.psi_min values, None = no snap
     (band_px 0); a number snaps a band of the base file's width (at least 1 px), or of each of
-    ``snap_band_grid``; ``snap_wide_grid``: boundary.min_half_width_px values (snap only wide cracks)."""
+    ``snap_band_grid``; ``snap_wide_grid``: boundary.min_half_width_px values (snap only wide cracks);
+    ``model``: the detector whose seeds are refined (default the shipped one)."""
     if width_weight < 0:
         raise ConfigError(f"width weight {width_weight}: must be >= 0")
     pairs = [(img, truth, name) for name, ps in sets.items() for img, truth in ps]
@@ -119,7 +121,7 @@ def calibrate_sets(sets: dict[str, list], seeds: str, base: HfrConfig,
         b = dataclasses.replace(base, seeds=dataclasses.replace(base.seeds, min_area_px=int(area)))
         cfg, info = _calibrate_conditioning(pairs, seeds, b, k1_grid, k2_grid, log, entropy_grid,
                                             ridge_grid, protect_grid, grow_grid, snap_grid, snap_wide_grid, snap_band_grid,
-                                            width_weight)
+                                            width_weight, model)
         log(f"seeds.min_area_px {area}: best objective {info['objective']}")
         if info["objective"] > best_score:
             best_cfg, best_info, best_score = cfg, info, info["objective"]
@@ -136,8 +138,8 @@ def _configured(base: HfrConfig, point: tuple) -> HfrConfig:
 
 def _calibrate_conditioning(pairs, seeds: str, base: HfrConfig, k1_grid, k2_grid, log, entropy_grid,
                             ridge_grid, protect_grid, grow_grid=None, snap_grid=None, snap_wide_grid=None,
-                            snap_band_grid=None, width_weight: float = 0.0) -> tuple[HfrConfig, dict]:
-    make_seed = seed_function(seeds, base.seeds)
+                            snap_band_grid=None, width_weight: float = 0.0, model=None) -> tuple[HfrConfig, dict]:
+    make_seed = seed_function(seeds, base.seeds, model)
     prepared = []
     for img, truth, name in pairs:
         seed, prob = make_seed(img, truth)
