@@ -304,3 +304,20 @@ def test_short_unsure_cracks_are_listed_but_not_confirmed(tmp_path):
     assert met["cracks"][0]["counted"] is False and "speck" in met["cracks"][0]["apart_reason"]
     page = (b / "hfr" / "report.html").read_text()
     assert "speck?" in page and "10000 mm long" in page
+
+
+def test_rover_hfr_model_option_detects_afresh_with_that_file(tmp_path, capsys):
+    import shutil
+    from pathlib import Path
+    from vision.detector_calibration import settings_path
+    from vision.model_files import resolve_model
+    b, _ = make_bundle(tmp_path / "run", length_px=300, detections=False)
+    # a model named that does not exist is a clear error, and no hfr/ is written
+    assert H.main([str(b), "--quiet", "--model", str(tmp_path / "nope.onnx")]) == 1
+    assert "nope.onnx" in capsys.readouterr().err and not (b / "hfr").exists()
+    m = tmp_path / "other" / "det.onnx"
+    m.parent.mkdir()
+    shutil.copy(resolve_model(None), m)
+    shutil.copy(settings_path(resolve_model(None)), settings_path(m))
+    res = run_hfr(b, HfrOptions(progress=False, model=m), say=lambda s: None)
+    assert "det.onnx" in json.loads((res.out_dir / "metrics.json").read_text())["seeds"]

@@ -46,6 +46,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="this run: the vehicle's path, m left of the lane centre (survey key lane.vehicle_offset_m)")
     ap.add_argument("--section-length-m", type=float, default=None,
                     help="section length, m (survey key section_length_m; default 10 or the whole run if shorter)")
+    ap.add_argument("--model", type=Path, default=None,
+                    help="the detector ONNX file (with its <model>.decode.json) when seeds are detected afresh "
+                         "(default: the shipped one; a bundle's own detections.jsonl is used first)")
     ap.add_argument("-v", "--verbose", action="store_true", help="per-crack lines (DEBUG) on stderr")
     ap.add_argument("--engine", choices=("local", "ray"), default="local",
                     help="local: this process (default); ray: the tiles as Ray tasks (pip install '.[fleet]')")
@@ -60,6 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     engine = None
     try:
         cfg = load_hfr_config(a.config)
+        if a.model is not None:        # a model asked for by name must exist: no silent seedless run
+            from vision.model_files import resolve_model
+            resolve_model(a.model)
         over = {k: v for k, v in (("section_length_m", a.section_length_m),) if v is not None}
         if a.lane_offset_m is not None:
             over["lane"] = {"vehicle_offset_m": a.lane_offset_m}
@@ -70,7 +76,8 @@ def main(argv: list[str] | None = None) -> int:
             engine = engine_from_args(a.engine, a.address, a.workers)
         res = run_hfr(a.bundle, HfrOptions(a.variant, a.overlap_px, not a.no_stitch, not a.quiet,
                                              join_gap_mm=a.join_gap_mm, edge_mm=a.edge_mm, speck_mm=a.speck_mm,
-                                             speck_confidence=a.speck_confidence, survey=survey), cfg, say, engine=engine)
+                                             speck_confidence=a.speck_confidence, survey=survey, model=a.model),
+                      cfg, say, engine=engine)
     except BundleBusyError as e:       # another run holds it: a queue tries again later, not a failure
         print(f"rover-hfr: error: {e}", file=sys.stderr)
         return BUSY_EXIT

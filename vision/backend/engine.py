@@ -23,7 +23,8 @@ class LocalEngine:
         self._source = None
 
     def open_seeds(self, plan: RunPlan, say: Callable[[str], None], detector: DetectorFactory | None) -> str:
-        self._source = seed_source(plan.bundle, plan.opts.variant, plan.cfg, say, plan.notes, detector)
+        self._source = seed_source(plan.bundle, plan.opts.variant, plan.cfg, say, plan.notes, detector,
+                                   plan.opts.model)
         return self._source.description
 
     def map(self, plan: RunPlan, jobs: Iterator[TileJob]) -> Iterator[tuple[TileJob, TileOut]]:

@@ -62,6 +62,8 @@ class HfrOptions:
     speck_mm: float = SPECK_MM                 # vision.crack_measure: the rover's rule too
     speck_confidence: float = SPECK_CONFIDENCE
     survey: SurveyConfig = field(default_factory=SurveyConfig)   # the crack rule, classes, sections
+    # the detector ONNX file (with its decode settings) when seeds are detected afresh; None = the shipped one
+    model: Path | None = None
 
 
 @dataclass

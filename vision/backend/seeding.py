@@ -96,9 +96,10 @@ class DetectionWindows:
 
 
 def seed_source(bundle: Path, variant: str, cfg: HfrConfig, say: Callable[[str], None], notes: list[str],
-                detector: DetectorFactory | None) -> SeedSource:
-    """Both halves in one process (engine: local)."""
-    return load_detections(bundle, variant, cfg, notes) or detector_source(seed_name(variant), cfg, say, notes, detector)
+                detector: DetectorFactory | None, model: Path | None = None) -> SeedSource:
+    """Both halves in one process (engine: local); ``model``: the YOLO file, default the shipped one."""
+    return load_detections(bundle, variant, cfg, notes) or detector_source(seed_name(variant), cfg, say, notes,
+                                                                            detector, model)
 
 
 def model_blob(path: Path) -> dict[str, bytes]:
