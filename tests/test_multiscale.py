@@ -139,3 +139,28 @@ def test_the_onboard_worker_runs_one_pass_unless_configured(tmp_path):
             assert w.detector.scales == want
         finally:
             w.close()
+
+
+def test_a_later_pass_skips_tiles_the_first_found_nothing_in_and_the_result_is_the_same():
+    img = cv2.imread(str(DATA / "images" / "013.jpg"))
+    wide = np.full((320, 1500, 3), 128, np.uint8)       # the photo, then plain grey road
+    wide[:, :480] = img
+    with YoloSegModel(MODEL, confidence=0.3) as m:
+        det = TiledDetector(m, scales=[1.0, 1.5], scales_mask_threshold=0.75)
+        runs = []
+        predict = m.predict
+        m.predict = lambda tile, valid=None: runs.append(tile.shape) or predict(tile, valid)
+        skipped = det.pass_seen(wide)
+        n_skipped, runs[:] = len(runs), []
+        full = det.pass_seen(wide, lowest_threshold=0.4)     # 2 x 0.4 < 1: nothing may be skipped
+        assert n_skipped < len(runs)
+        a = instances_to_mask(det.decode_passes(skipped, wide.shape[:2], 0.75), wide.shape[:2])
+        b = instances_to_mask(det.decode_passes(full, wide.shape[:2], 0.75), wide.shape[:2])
+    assert a.any() and np.array_equal(a, b)
+
+
+def test_box_pairs_are_the_overlapping_ones():
+    from vision.tiling import box_pairs
+    boxes = [(0, 0, 10, 10), (11, 0, 20, 10), (30, 30, 40, 40), (5, 5, 8, 8)]
+    assert box_pairs(boxes, 0) == [(0, 3)]
+    assert box_pairs(boxes, 2) == [(0, 1), (0, 3), (1, 3)]     # 11 - 2 < 8 + 2

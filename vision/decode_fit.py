@@ -79,7 +79,8 @@ def fit_scales(model_path: Path, split: Path, scale_sets: list[list[float]], thr
             for name, photos in sets.items():
                 cs = {t: Counts() for t in thresholds}
                 for img, truth in photos:
-                    passes = det.pass_seen(img)        # the model runs once; each threshold re-draws the masks
+                    # the model runs once; each threshold re-draws the masks
+                    passes = det.pass_seen(img, lowest_threshold=min(thresholds))
                     for t in thresholds:
                         cs[t].add(instances_to_mask(det.decode_passes(passes, img.shape[:2], t), img.shape[:2]), truth)
                 for t in thresholds:

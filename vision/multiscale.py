@@ -21,7 +21,6 @@ import cv2
 import numpy as np
 
 from core.errors import VisionError
-from vision.crack_joining import UnionFind
 from vision.yolo_seg import Instance
 
 SCALE_RANGE = (0.5, 2.0)
@@ -74,11 +73,6 @@ def rescale_instance(inst: Instance, scale: float, shape: tuple[int, int], thres
     return Instance((x0, y0, x1, y1), prob > threshold, inst.confidence, inst.class_id, prob)
 
 
-def _touch(a: Instance, b: Instance, gap_px: int) -> bool:
-    from vision.tiling import _touching
-    return _touching(a, b, gap_px)
-
-
 def combine_passes(passes: list[list[Instance]], threshold: float, gap_px: int = 2,
                    min_confidence: float = 0.0) -> list[Instance]:
     # tiles of one pass that overlap take the higher probability (the pass's max), not a vote
@@ -87,12 +81,9 @@ def combine_passes(passes: list[list[Instance]], threshold: float, gap_px: int =
     k = len(passes)
     if k == 1:
         return sorted((i for i in passes[0] if i.mask.any()), key=lambda i: -i.confidence)
+    from vision.tiling import touching_groups
     flat = [(p, inst) for p, insts in enumerate(passes) for inst in insts]
-    uf = UnionFind()
-    for i in range(len(flat)):
-        for j in range(i + 1, len(flat)):
-            if uf.find(i) != uf.find(j) and _touch(flat[i][1], flat[j][1], gap_px):
-                uf.union(i, j)
+    uf = touching_groups([inst for _, inst in flat], gap_px)
     groups: dict[int, list[tuple[int, Instance]]] = {}
     for i, m in enumerate(flat):
         groups.setdefault(uf.find(i), []).append(m)

@@ -67,16 +67,36 @@ def _touching(a: Instance, b: Instance, gap_px: int) -> bool:
     return bool((grown & mb).any())
 
 
+def box_pairs(boxes: list[tuple[int, int, int, int]], gap_px: int) -> list[tuple[int, int]]:
+    """(i, j), i < j, of the boxes that overlap once grown by ``gap_px``: the only pairs whose
+    masks can touch (a numpy sweep, not a Python loop over every pair)."""
+    if len(boxes) < 2:
+        return []
+    b = np.asarray(boxes, np.int64)
+    out = []
+    for i in range(len(b) - 1):
+        r = b[i + 1:]
+        hit = ((np.maximum(r[:, 0], b[i, 0]) - gap_px < np.minimum(r[:, 2], b[i, 2]) + gap_px)
+               & (np.maximum(r[:, 1], b[i, 1]) - gap_px < np.minimum(r[:, 3], b[i, 3]) + gap_px))
+        out.extend((i, i + 1 + int(k)) for k in np.nonzero(hit)[0])
+    return out
+
+
+def touching_groups(instances: list[Instance], gap_px: int) -> UnionFind:
+    """Union-find over ``instances`` (by index) joining those whose masks touch within ``gap_px``."""
+    uf = UnionFind()
+    for i, j in box_pairs([x.box for x in instances], gap_px):
+        if uf.find(i) != uf.find(j) and _touching(instances[i], instances[j], gap_px):
+            uf.union(i, j)
+    return uf
+
+
 def merge_instances(seen: list[Seen], min_confidence: float = MIN_CONFIDENCE,
                     gap_px: int = 2) -> list[Instance]:
     """Group touching instances and aggregate each group into one instance (see module doc)."""
     seen = [s for s in seen if s.instance.confidence >= min_confidence]
     n = len(seen)
-    uf = UnionFind()
-    for i in range(n):
-        for j in range(i + 1, n):
-            if uf.find(i) != uf.find(j) and _touching(seen[i].instance, seen[j].instance, gap_px):
-                uf.union(i, j)
+    uf = touching_groups([s.instance for s in seen], gap_px)
     groups: dict[int, list[Seen]] = {}
     for i in range(n):
         groups.setdefault(uf.find(i), []).append(seen[i])
@@ -171,8 +191,11 @@ class TiledDetector:
         self.close()
 
     def detect_seen(self, image_bgr: np.ndarray, valid: np.ndarray | None = None,
-                    one_pass_up_to: float = 1.25) -> list[Seen]:
-        """Raw per-tile instances in image pixels (tiles with no valid pixel are skipped)."""
+                    one_pass_up_to: float = 1.25, near_boxes: list | None = None) -> list[Seen]:
+        """Raw per-tile instances in image pixels (tiles with no valid pixel are skipped, and with
+        ``near_boxes`` those that meet none of the boxes)."""
+        if near_boxes is not None and not near_boxes:
+            return []
         h, w = image_bgr.shape[:2]
         tw, th = self.model.input_size
         # a frame a little larger than the model is still one pass (the letterbox downsizes it)
@@ -183,6 +206,9 @@ class TiledDetector:
             for x in tile_origins(w, tw, int(tw * self.overlap_frac)):
                 window = (x, y, min(x + tw, w), min(y + th, h))
                 if valid is not None and not valid[window[1]:window[3], window[0]:window[2]].any():
+                    continue
+                if near_boxes is not None and not any(b[0] < window[2] and b[2] > window[0] and b[1] < window[3]
+                                                      and b[3] > window[1] for b in near_boxes):
                     continue
                 tile = image_bgr[window[1]:window[3], window[0]:window[2]]
                 tile_valid = None if valid is None else valid[window[1]:window[3], window[0]:window[2]]
@@ -195,16 +221,26 @@ class TiledDetector:
             return merge_instances(self.detect_seen(image_bgr, valid), self.min_confidence)
         return self.decode_passes(self.pass_seen(image_bgr, valid), image_bgr.shape[:2], self.scales_mask_threshold)
 
-    def pass_seen(self, image_bgr: np.ndarray, valid: np.ndarray | None = None) -> list[tuple[float, list[Seen]]]:
-        """Per scale: the raw per-tile instances in that pass's pixels."""
-        out = []
+    def pass_seen(self, image_bgr: np.ndarray, valid: np.ndarray | None = None,
+                  lowest_threshold: float | None = None) -> list[tuple[float, list[Seen]]]:
+        """Per scale: the raw per-tile instances in that pass's pixels. A later pass skips the tiles
+        where the first found nothing, when the passes' mean cannot reach the threshold there
+        (``lowest_threshold``, default the detector's own, above (K - 1) / K for K passes): exact."""
+        t = self.scales_mask_threshold if lowest_threshold is None else lowest_threshold
+        k = len(self.scales)
+        out: list[tuple[float, list[Seen]]] = []
         for s in self.scales:
+            boxes = None
+            if out and k * t > k - 1:
+                s0 = out[0][0]
+                boxes = [tuple(v * s / s0 for v in x.instance.box) for x in out[0][1]
+                         if x.instance.confidence >= self.min_confidence]
             if s == 1.0:
-                out.append((s, self.detect_seen(image_bgr, valid)))
+                out.append((s, self.detect_seen(image_bgr, valid, near_boxes=boxes)))
             else:
                 img, v = resize_for_pass(image_bgr, valid, s)
                 # a pass scaled up is tiled at the model's size: a letterbox would scale it back down
-                out.append((s, self.detect_seen(img, v, one_pass_up_to=1.0)))
+                out.append((s, self.detect_seen(img, v, one_pass_up_to=1.0, near_boxes=boxes)))
         return out
 
     def decode_passes(self, passes: list[tuple[float, list[Seen]]], shape: tuple[int, int],
