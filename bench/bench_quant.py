@@ -6,7 +6,7 @@
 1. Speed: onnxruntime with intra_op_num_threads=1, the bare session on a letterboxed photo,
    float and INT8 calls interleaved (so both see the same machine load), median of each;
    and the full predict (letterbox, decode, masks) on real photos the same way.
-2. Accuracy: the ``yolo`` segmenter of each file (its decode settings, floor 0.3) on the
+2. Accuracy: the ``yolo`` segmenter of each file (its decode settings in one pass, floor 0.3) on the
    validation photos of every dataset of the split, and the mean-width error.
 The issue's rule: ship the INT8 file when it is >= 1.8x faster and loses <= 0.01 F1 on every set.
 """
@@ -68,7 +68,8 @@ def main(argv: list[str] | None = None) -> int:
             pairs = labelled_pairs(split, "val")
             row = {}
             for kind, path in (("float", a.float_model), ("int8", a.int8_model)):
-                r = evaluate_pairs(pairs, yolo_segmenter(path))
+                # one pass for both: the Pi's decode (detect.multiscale false), the model against the model
+                r = evaluate_pairs(pairs, yolo_segmenter(path, scales=[1.0]))
                 row[kind] = {k: round(r[k], 4) for k in ("f1", "f1_tol2", "width_error") if k in r}
             row["f1_loss"] = round(row["float"]["f1"] - row["int8"]["f1"], 4)
             out[name] = row

@@ -20,18 +20,20 @@ import numpy as np
 Segmenter = Callable[[np.ndarray], np.ndarray]
 
 
-def yolo_detector(model: str | Path | None = None, confidence: float = 0.3, keep_probability: bool = False):
-    """A model file as a tiled detector: its decode settings, the floor ``confidence``, one thread."""
+def yolo_detector(model: str | Path | None = None, confidence: float = 0.3, keep_probability: bool = False,
+                  scales=None):
+    """A model file as a tiled detector: its decode settings, the floor ``confidence``, one thread;
+    ``scales`` None = the decode settings' (vision.multiscale), [1.0] = one pass."""
     from vision.tiling import TiledDetector
     from vision.yolo_seg import YoloSegModel
     m = YoloSegModel(model, confidence=confidence, threads=1, keep_probability=keep_probability)
-    return TiledDetector(m, min_confidence=confidence)
+    return TiledDetector(m, min_confidence=confidence, scales=scales)
 
 
-def yolo_segmenter(model: str | Path | None = None, confidence: float = 0.3) -> Segmenter:
+def yolo_segmenter(model: str | Path | None = None, confidence: float = 0.3, scales=None) -> Segmenter:
     """A model file as a segmenter (the union of its instance masks)."""
     from vision.yolo_seg import instances_to_mask
-    detector = yolo_detector(model, confidence)
+    detector = yolo_detector(model, confidence, scales=scales)
     return lambda img: instances_to_mask(detector.detect(img), img.shape[:2])
 
 
