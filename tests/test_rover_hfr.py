@@ -321,3 +321,19 @@ def test_rover_hfr_model_option_detects_afresh_with_that_file(tmp_path, capsys):
     shutil.copy(settings_path(resolve_model(None)), settings_path(m))
     res = run_hfr(b, HfrOptions(progress=False, model=m), say=lambda s: None)
     assert "det.onnx" in json.loads((res.out_dir / "metrics.json").read_text())["seeds"]
+
+
+def test_detect_afresh_passes_over_the_onboard_detections(tmp_path):
+    b, _ = make_bundle(tmp_path / "run", length_px=500)          # with its detections.jsonl
+    called = []
+
+    def detector(name):
+        called.append(name)
+        return lambda bgr: (cv2.GaussianBlur(bgr[..., 0], (0, 0), 3) < 135).astype(np.uint8) * 255
+
+    res = run_hfr(b, OPTS, say=lambda m: None, detector=detector)
+    assert called == [] and "afresh" not in json.loads((b / "hfr" / "metrics.json").read_text())["seeds"]
+    res = run_hfr(b, HfrOptions(progress=False, detect_afresh=True), say=lambda m: None, detector=detector)
+    assert called == ["yolo"] and len(res.cracks) == 1
+    assert any("not used (asked to detect afresh)" in n for n in res.notes)
+    assert "afresh" in json.loads((b / "hfr" / "metrics.json").read_text())["seeds"]

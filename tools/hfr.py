@@ -47,8 +47,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--section-length-m", type=float, default=None,
                     help="section length, m (survey key section_length_m; default 10 or the whole run if shorter)")
     ap.add_argument("--model", type=Path, default=None,
-                    help="the detector ONNX file (with its <model>.decode.json) when seeds are detected afresh "
-                         "(default: the shipped one; a bundle's own detections.jsonl is used first)")
+                    help="detect afresh with this detector ONNX file (with its <model>.decode.json), not the "
+                         "bundle's on-board detections.jsonl (default: those, else the shipped model)")
+    ap.add_argument("--detect-afresh", action="store_true",
+                    help="detect on the strip even when the bundle holds the on-board detections.jsonl")
     ap.add_argument("-v", "--verbose", action="store_true", help="per-crack lines (DEBUG) on stderr")
     ap.add_argument("--engine", choices=("local", "ray"), default="local",
                     help="local: this process (default); ray: the tiles as Ray tasks (pip install '.[fleet]')")
@@ -76,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
             engine = engine_from_args(a.engine, a.address, a.workers)
         res = run_hfr(a.bundle, HfrOptions(a.variant, a.overlap_px, not a.no_stitch, not a.quiet,
                                              join_gap_mm=a.join_gap_mm, edge_mm=a.edge_mm, speck_mm=a.speck_mm,
-                                             speck_confidence=a.speck_confidence, survey=survey, model=a.model),
+                                             speck_confidence=a.speck_confidence, survey=survey, model=a.model,
+                                             detect_afresh=a.detect_afresh or a.model is not None),
                       cfg, say, engine=engine)
     except BundleBusyError as e:       # another run holds it: a queue tries again later, not a failure
         print(f"rover-hfr: error: {e}", file=sys.stderr)

@@ -24,7 +24,7 @@ class LocalEngine:
 
     def open_seeds(self, plan: RunPlan, say: Callable[[str], None], detector: DetectorFactory | None) -> str:
         self._source = seed_source(plan.bundle, plan.opts.variant, plan.cfg, say, plan.notes, detector,
-                                   plan.opts.model)
+                                   plan.opts.model, plan.opts.detect_afresh)
         return self._source.description
 
     def map(self, plan: RunPlan, jobs: Iterator[TileJob]) -> Iterator[tuple[TileJob, TileOut]]:

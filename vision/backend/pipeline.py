@@ -64,6 +64,8 @@ class HfrOptions:
     survey: SurveyConfig = field(default_factory=SurveyConfig)   # the crack rule, classes, sections
     # the detector ONNX file (with its decode settings) when seeds are detected afresh; None = the shipped one
     model: Path | None = None
+    # detect afresh even when the bundle holds the on-board detections (a newer detector over an old bundle)
+    detect_afresh: bool = False
 
 
 @dataclass

@@ -193,7 +193,7 @@ class RayEngine:
     def open_seeds(self, plan: RunPlan, say: Callable[[str], None], detector: DetectorFactory | None) -> str:
         ray = _ray()
         self._windows, self._spec_ref, self._key, self._noseeds = None, None, None, False
-        det = load_detections(plan.bundle, plan.opts.variant, plan.cfg, plan.notes)
+        det = load_detections(plan.bundle, plan.opts.variant, plan.cfg, plan.notes, plan.opts.detect_afresh)
         if det is not None:
             self._windows = DetectionWindows(det)
             return det.description

@@ -32,11 +32,17 @@ def seed_name(variant: str) -> str:
     return VARIANT_PLAN.get(variant, ("yolo", None))[0]
 
 
-def load_detections(bundle: Path, variant: str, cfg: HfrConfig, notes: list[str]) -> DetectionSeeds | None:
+def load_detections(bundle: Path, variant: str, cfg: HfrConfig, notes: list[str],
+                    afresh: bool = False) -> DetectionSeeds | None:
     """The bundle's detections when the variant seeds from YOLO and the file has some, else None
-    (the reason is noted: the run then detects afresh)."""
+    (the reason is noted: the run then detects afresh); ``afresh``: None whatever the file holds
+    (a newer detector over an old bundle)."""
     name = seed_name(variant)
     det_path = bundle / "detections.jsonl"
+    if name == "yolo" and afresh:
+        if det_path.exists():
+            notes.append(f"{det_path}: not used (asked to detect afresh); detecting afresh on the strip")
+        return None
     if name == "yolo" and det_path.exists():
         src = DetectionSeeds.load(det_path, cfg.seeds)
         if src.skipped_lines:
@@ -96,10 +102,11 @@ class DetectionWindows:
 
 
 def seed_source(bundle: Path, variant: str, cfg: HfrConfig, say: Callable[[str], None], notes: list[str],
-                detector: DetectorFactory | None, model: Path | None = None) -> SeedSource:
-    """Both halves in one process (engine: local); ``model``: the YOLO file, default the shipped one."""
-    return load_detections(bundle, variant, cfg, notes) or detector_source(seed_name(variant), cfg, say, notes,
-                                                                            detector, model)
+                detector: DetectorFactory | None, model: Path | None = None, afresh: bool = False) -> SeedSource:
+    """Both halves in one process (engine: local); ``model``: the YOLO file, default the shipped one;
+    ``afresh``: detect even when the bundle holds detections."""
+    return (load_detections(bundle, variant, cfg, notes, afresh)
+            or detector_source(seed_name(variant), cfg, say, notes, detector, model))
 
 
 def model_blob(path: Path) -> dict[str, bytes]:
