@@ -75,12 +75,10 @@ def rescale_instance(inst: Instance, scale: float, shape: tuple[int, int], thres
 
 def combine_passes(passes: list[list[Instance]], threshold: float, gap_px: int = 2,
                    min_confidence: float = 0.0) -> list[Instance]:
-    # tiles of one pass that overlap take the higher probability (the pass's max), not a vote
     """One instance per group of touching instances across the passes (see module doc); every
     instance in the photo's pixels with its probability. Strongest first."""
+    # tiles of one pass that overlap take the higher probability (the pass's max), not a vote
     k = len(passes)
-    if k == 1:
-        return sorted((i for i in passes[0] if i.mask.any()), key=lambda i: -i.confidence)
     from vision.tiling import touching_groups
     flat = [(p, inst) for p, insts in enumerate(passes) for inst in insts]
     uf = touching_groups([inst for _, inst in flat], gap_px)

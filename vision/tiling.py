@@ -250,8 +250,7 @@ class TiledDetector:
         if [s for s, _ in passes] == [1.0]:
             seen = passes[0][1]
             if threshold != self.model.mask_threshold:
-                seen = [Seen(Instance(x.instance.box, x.instance.probability > threshold, x.instance.confidence,
-                                      x.instance.class_id, x.instance.probability), x.window) for x in seen]
+                seen = [Seen(rescale_instance(x.instance, 1.0, shape, threshold), x.window) for x in seen]
             return merge_instances(seen, self.min_confidence)
         per_pass = []
         for s, seen in passes:

@@ -28,7 +28,7 @@ from typing import Callable, Iterator
 
 from core.errors import ClusterError, ModelError, RoverError, VisionError
 from vision.backend.pipeline import RunPlan, TileJob, TileOut, TileStep
-from vision.backend.seeding import (DetectionWindows, DetectorFactory, ShippedModel, default_model,
+from vision.backend.seeding import (DetectionWindows, DetectorFactory, ShippedModel,
                                     detector_source, load_detections, model_blob, no_detector_note, seed_name)
 from vision.hfr.bundle_seeds import NoSeeds
 from vision.model_files import resolve_model
@@ -201,7 +201,7 @@ class RayEngine:
         spec = SeedSpec(name, plan.cfg, detector)
         if detector is None and name == "yolo":
             try:
-                path = resolve_model(plan.opts.model) if plan.opts.model is not None else default_model()
+                path = resolve_model(plan.opts.model)      # None = the shipped model
                 spec.model_name, spec.model = path.name, model_blob(path)
             except ModelError as e:
                 plan.notes.append(no_detector_note(name, e))
