@@ -4,6 +4,7 @@ which moves on only when that link's overlap runs out, instead of every frame be
 import csv
 import math
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -91,3 +92,33 @@ def test_a_dense_keyframe_link_can_be_tracked(smooth_bundle, tmp_path, min_pairs
     # than the dense link (median 2.3 against under 1.5 mrad): why the option is off by default
     err = np.array(err) - err[0]
     assert np.median(np.abs(err)) < 3e-3, np.round(1e3 * err, 2)
+
+
+def _along_track_steps_mm(bundle):
+    """Frame-to-frame change of the camera track's along-track error (mm): a frame placed with the
+    wrong mount pitch is shifted along the road and back."""
+    truth = {int(r["t_ns"]): float(r["x_m"]) for r in _rows(bundle / "sim" / "frames.csv")}
+    traj = np.loadtxt(bundle / "strip" / "trajectory.csv", delimiter=",", skiprows=1, ndmin=2)
+    return 1e3 * np.diff(traj[:, 2] - np.array([truth[int(t)] for t in traj[:, 1]]))
+
+
+def test_dense_frames_can_take_their_mount_from_their_keypoints(smooth_bundle, tmp_path):
+    """stitch.dense_link_keypoint_mount: the dense link aligns the calibrated views rigidly, so a dense
+    frame's vibration pitch stays in its along-track position; its keypoints (too few for the rotation)
+    still show the keystone. Measured on this run: along-track step rms 1.91 -> 1.40 mm."""
+    assert not RoverConfig().vision.stitch.dense_link_keypoint_mount       # off: bench/RESULTS.md, session 17
+    copy = tmp_path / "b"
+    shutil.copytree(smooth_bundle, copy, ignore=shutil.ignore_patterns("strip", "hfr"))
+    cfg = RoverConfig()
+    cfg.vision.stitch.dense_link_keypoint_mount = True
+    stitch_bundle(copy, cfg)
+    rows = _rows(copy / "strip" / "placements.csv")
+    assert sum(r["rung"] == "dense" for r in rows) >= 0.6 * len(rows)
+    base, keyp = _along_track_steps_mm(smooth_bundle), _along_track_steps_mm(copy)
+    rms = lambda a: float(np.sqrt(np.mean(a ** 2)))
+    assert rms(keyp) < 0.85 * rms(base), (rms(keyp), rms(base))
+    assert np.percentile(np.abs(keyp), 90) < np.percentile(np.abs(base), 90)
+    # the dense frames' mount is solved, not left at the calibration
+    obs = [pl.pitch_rad for k, st, pl, *_ in drive(smooth_bundle, tmp_path / "out", dense_link_keypoint_mount=True)
+           if pl.rung == "dense"]
+    assert np.mean(np.abs(obs) > 1e-5) > 0.8

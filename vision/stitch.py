@@ -126,6 +126,7 @@ class Stitcher:
         self._weak_params = DenseParams(scale=dense_scale, max_disagreement_px=cfg.max_disagreement_mm * px_per_mm,
                                         keystone=cfg.mount_solve and cfg.dense_link_mount)
         self._weak_travel_m = self._footprint_m * WEAK_KEYFRAME_TRAVEL
+        self._weak_inliers = cfg.weak_link_inliers or 3 * cfg.min_inliers
         self.rungs = {k: 0 for k in ("first",) + RUNGS + ("skipped",)}
         self.last_registration = None
         self._last_t_ns: int | None = None
@@ -256,14 +257,16 @@ class Stitcher:
         if placed is not None:
             # few keypoint inliers: the overlap is getting thin, move on; a frame the lighting-robust
             # or dense rung had to place is a poor reference: the good keyframe stays while in view
-            weak = rung in ("keyframe", "previous") and inliers < 3 * self.cfg.min_inliers
+            weak = rung in ("keyframe", "previous") and inliers < self._weak_inliers
             weak_dense = keystone = False
+            kp_link = None
             d = None
             if weak and travelled <= self._weak_travel_m:
                 # weak texture: promoting every such frame made 0.05 m links of 1-2 mrad each;
                 # link it densely to the keyframe and move the keyframe on only when that runs out
                 d = self._dense_link(feats, kf, np.linalg.inv(kf.H) @ r.H @ T)
                 if d is not None:
+                    kp_link = (r, T, src, dst)
                     reason = note + f"weak texture ({inliers} keypoint inliers): dense link to keyframe {kf.index}" + \
                         (f" after {why}" if why else "")
                     rung, r, T, inliers, src, dst = "dense", kf, d.rigid, len(d.src), d.src, d.dst
@@ -293,6 +296,8 @@ class Stitcher:
             if (rung != "dense" or keystone or (dense_track and refined)) and (solve or r.pitch_rad or r.height_m):
                 lf = fit_link(self.mount, src, dst, T, r.pitch_rad, r.height_m, self.mount_prior, free=solve)
                 T, pitch, height = lf.rigid, lf.pitch_rad, lf.height_m
+            elif weak_dense and solve and self.cfg.dense_link_keypoint_mount and len(kp_link[2]) >= self.cfg.min_inliers:
+                pitch, height, T, src = self._dense_keypoint_mount(kp_link, src, dst, T, r)
             elif refined:
                 # tracked pairs show the link's own keystone: taken out of this link's pairs only
                 src, T = keystone_free_link(self.mount, src, dst, T, self.mount_prior)
@@ -372,6 +377,30 @@ class Stitcher:
             return None
         d = register_dense(dn, do, predicted, self.centre_px, self._weak_params)
         return d if d.ok else None
+
+    def _dense_keypoint_mount(self, kp_link, src: np.ndarray, dst: np.ndarray, dense: np.ndarray,
+                              kf: _Ref) -> tuple[float, float, np.ndarray, np.ndarray]:
+        """A dense-linked frame's mount from its keypoint pairs, and the dense link's rigid motion
+        with that mount (and the keyframe's) taken out: (pitch, height, rigid, src), ``src`` the
+        dense pairs' new-frame points moved so that they carry that mount for the adjustment.
+
+        The dense match aligns the two calibrated views rigidly, so the frame's pitch shift (the
+        vibration's, 4-8 mm along the road) stays in its translation; the keypoints, too few or too
+        noisy for the rotation, still show the keystone."""
+        r_kp, T_kp, s_kp, d_kp = kp_link
+        lf = fit_link(self.mount, s_kp, d_kp, T_kp, r_kp.pitch_rad, r_kp.height_m, self.mount_prior, free=True)
+        dst_c = self.mount.corrected(dst, kf.pitch_rad, kf.height_m)
+        src_c = self.mount.corrected(src, lf.pitch_rad, lf.height_m)
+        # the dense link's rotation is kept (it is what the chain's heading rests on here): only
+        # the translation takes the mount out
+        rigid = dense.copy()
+        rigid[:2, 2] = dst_c.mean(0) - dense[:2, :2] @ src_c.mean(0)
+        # the points whose mount-corrected position the rigid motion takes to the keyframe's (the
+        # flows are a few px and smooth: one fixed-point step inverts the correction)
+        q = apply_h(np.linalg.inv(rigid), dst_c)
+        back = q - (self.mount.corrected(q, lf.pitch_rad, lf.height_m) - q)
+        back = q - (self.mount.corrected(back, lf.pitch_rad, lf.height_m) - back)
+        return lf.pitch_rad, lf.height_m, rigid, back
 
     def _fine(self, gray: np.ndarray | None, gate: bool) -> Features | None:
         """Finer keypoints of a keyframe (StitchConfig.fine_keyframe_link) while ``gate`` (enough frames
