@@ -360,3 +360,32 @@ def test_keyframe_links_are_tracked_and_keep_the_track(drives, vibrating):
     err = traj[:, 2:4] - np.array([truth[int(t)] for t in traj[:, 1]])
     # along the track the vibration's jumps stay (the frames' mount is not solved), across it the chain holds
     assert np.abs(err[:, 1]).max() < 0.003 and np.hypot(*err.T).max() < 0.02
+
+
+def test_a_dense_link_with_a_known_mount_lands_the_frame_where_it_is(model):
+    """vision.mount.mounted_rigid_link (stitch.dense_link_keypoint_mount): given the new frame's
+    pitch (from its keypoints), the dense match's rigid motion loses the pitch shift along the track,
+    keeps its rotation, and its pairs carry that pitch for the adjustment (fit_link reads it back)."""
+    from vision.mount import mounted_rigid_link
+    rect = model.rect
+    rng = np.random.default_rng(1)
+    tex = cv2.GaussianBlur(rng.normal(128, 40, (rect.height, rect.width + 400)).astype(np.float32), (0, 0), 3)
+    tex = np.clip((tex - 128) * 3 + 128, 0, 255).astype(np.uint8)
+    old = tex[:, :rect.width].copy()
+    pitch = math.radians(0.3)
+    pose = pose_to_matrix(np.array([2e-4, 120.0, 1.0]))
+    new = cv2.warpPerspective(tex, pose @ model.correction(pitch, 0.0), (rect.width, rect.height),
+                              flags=cv2.WARP_INVERSE_MAP | cv2.INTER_LINEAR)
+    o = rect.origin_bev[None, :2]
+    p = DenseParams()
+    d = register_dense(reduce(new, p.scale), reduce(old, p.scale),
+                       pose, (float(rect.width / 2), float(rect.height / 2)), p)
+    assert d.ok, d.reason
+    off = float(np.linalg.norm(apply_h(d.rigid, o) - apply_h(pose, o)))
+    rigid, src = mounted_rigid_link(model, d.src, d.dst, d.rigid, pitch, 0.0, 0.0, 0.0)
+    on = float(np.linalg.norm(apply_h(rigid, o) - apply_h(pose, o)))
+    assert off > 3.0 and on < 1.0, (off, on)
+    assert rigid[1, 0] == d.rigid[1, 0] and rigid[0, 0] == d.rigid[0, 0]
+    f = fit_link(model, src, d.dst, rigid, 0.0, 0.0, free=True)
+    assert f.pitch_rad == pytest.approx(pitch, rel=0.25)      # under the mount prior, as any link
+    assert float(np.linalg.norm(apply_h(f.rigid, o) - apply_h(pose, o))) < 1.0

@@ -130,3 +130,24 @@ def keystone_free_link(model: MountModel, src: np.ndarray, dst: np.ndarray, rigi
     lf = fit_link(model, src, dst, rigid0, 0.0, 0.0, prior, free=True)
     corrected = model.corrected(src, lf.pitch_rad, lf.height_m)
     return corrected, fit_rigid(corrected, dst)
+
+
+def mounted_rigid_link(model: MountModel, src: np.ndarray, dst: np.ndarray, rigid: np.ndarray,
+                       pitch_rad: float, height_m: float, ref_pitch_rad: float,
+                       ref_height_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """A rigid link between two calibrated views (the dense matcher's) with the frames' mounts
+    taken out: (rigid, src), ``src`` moved so that the pairs carry the new frame's mount.
+
+    A rigid alignment of the calibrated views keeps the new frame's pitch shift (4-8 mm along the
+    road under vibration) in its translation. With the mount known from elsewhere (its keypoints),
+    the rotation is kept, the translation is the one between the corrected points, and ``src`` are
+    the points whose corrected position that motion takes to the reference's corrected ``dst``."""
+    dst_c = model.corrected(dst, ref_pitch_rad, ref_height_m)
+    src_c = model.corrected(src, pitch_rad, height_m)
+    out = rigid.copy()
+    out[:2, 2] = dst_c.mean(0) - rigid[:2, :2] @ src_c.mean(0)
+    q = apply_h(np.linalg.inv(out), dst_c)
+    # the flows are a few px and smooth: two fixed-point steps invert the correction
+    back = q - (model.corrected(q, pitch_rad, height_m) - q)
+    back = q - (model.corrected(back, pitch_rad, height_m) - back)
+    return out, back

@@ -29,7 +29,7 @@ from vision.enhance import EnhanceParams, enhance
 from vision.frame_quality import FrameQuality
 from vision.gyro_fusion import GyroFusion
 from vision.ladder import MIN_REGISTER_OVERLAP, RUNGS, WIDE_SEARCH
-from vision.mount import MountModel, MountPrior, fit_link, keystone_free_link
+from vision.mount import MountModel, MountPrior, fit_link, keystone_free_link, mounted_rigid_link
 from vision.placements import Placement, PlacementLog
 from vision.rectify import Rectifier
 from vision.register import Features, Registrar, RegisterParams, apply_h, track
@@ -297,7 +297,10 @@ class Stitcher:
                 lf = fit_link(self.mount, src, dst, T, r.pitch_rad, r.height_m, self.mount_prior, free=solve)
                 T, pitch, height = lf.rigid, lf.pitch_rad, lf.height_m
             elif weak_dense and solve and self.cfg.dense_link_keypoint_mount and len(kp_link[2]) >= self.cfg.min_inliers:
-                pitch, height, T, src = self._dense_keypoint_mount(kp_link, src, dst, T, r)
+                r_kp, T_kp, s_kp, d_kp = kp_link
+                lf = fit_link(self.mount, s_kp, d_kp, T_kp, r_kp.pitch_rad, r_kp.height_m, self.mount_prior)
+                pitch, height = lf.pitch_rad, lf.height_m
+                T, src = mounted_rigid_link(self.mount, src, dst, T, pitch, height, r.pitch_rad, r.height_m)
             elif refined:
                 # tracked pairs show the link's own keystone: taken out of this link's pairs only
                 src, T = keystone_free_link(self.mount, src, dst, T, self.mount_prior)
@@ -377,30 +380,6 @@ class Stitcher:
             return None
         d = register_dense(dn, do, predicted, self.centre_px, self._weak_params)
         return d if d.ok else None
-
-    def _dense_keypoint_mount(self, kp_link, src: np.ndarray, dst: np.ndarray, dense: np.ndarray,
-                              kf: _Ref) -> tuple[float, float, np.ndarray, np.ndarray]:
-        """A dense-linked frame's mount from its keypoint pairs, and the dense link's rigid motion
-        with that mount (and the keyframe's) taken out: (pitch, height, rigid, src), ``src`` the
-        dense pairs' new-frame points moved so that they carry that mount for the adjustment.
-
-        The dense match aligns the two calibrated views rigidly, so the frame's pitch shift (the
-        vibration's, 4-8 mm along the road) stays in its translation; the keypoints, too few or too
-        noisy for the rotation, still show the keystone."""
-        r_kp, T_kp, s_kp, d_kp = kp_link
-        lf = fit_link(self.mount, s_kp, d_kp, T_kp, r_kp.pitch_rad, r_kp.height_m, self.mount_prior, free=True)
-        dst_c = self.mount.corrected(dst, kf.pitch_rad, kf.height_m)
-        src_c = self.mount.corrected(src, lf.pitch_rad, lf.height_m)
-        # the dense link's rotation is kept (it is what the chain's heading rests on here): only
-        # the translation takes the mount out
-        rigid = dense.copy()
-        rigid[:2, 2] = dst_c.mean(0) - dense[:2, :2] @ src_c.mean(0)
-        # the points whose mount-corrected position the rigid motion takes to the keyframe's (the
-        # flows are a few px and smooth: one fixed-point step inverts the correction)
-        q = apply_h(np.linalg.inv(rigid), dst_c)
-        back = q - (self.mount.corrected(q, lf.pitch_rad, lf.height_m) - q)
-        back = q - (self.mount.corrected(back, lf.pitch_rad, lf.height_m) - back)
-        return lf.pitch_rad, lf.height_m, rigid, back
 
     def _fine(self, gray: np.ndarray | None, gate: bool) -> Features | None:
         """Finer keypoints of a keyframe (StitchConfig.fine_keyframe_link) while ``gate`` (enough frames
