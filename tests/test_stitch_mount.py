@@ -191,6 +191,7 @@ class Drives:
                   "mount_min_frames_per_keyframe": 8.0,                 # nothing tracked below them
                   "keyframe_link_track_ungated": False},
         "untracked_cross": {"keyframe_link_track_px": 0, "cross_links": 2},
+        "tracked_cross": {"cross_links_tracked": True},                 # cross links tracked too
         "track_ungated": {"chain_min_frames_per_keyframe": 8.0},        # the fine link gated off, the link
                                                                         # still tracked (the default)
         "mount_only": {"chain_min_frames_per_keyframe": 8.0,            # the fine link gated off, the mount
@@ -310,6 +311,22 @@ def test_a_new_keyframe_is_also_linked_to_the_frames_between(drives):
         crossed += int(len(older) == 3 and all(o["before"] < j < o["index"] for j in older - {o["before"]}))
         assert all(n >= o["min_inliers"] // 2 for _, n in o["links"])
     assert len(new) >= 5 and crossed >= 0.8 * len(new)
+
+
+def test_cross_links_can_be_tracked_like_the_keyframe_link(drives):
+    """stitch.cross_links_tracked: a new keyframe's links to the frames between carry tracked corner
+    pairs (more than a keypoint link keeps, LINK_POINTS), one tracking call per cross link beside the
+    keyframe link's; by default they stay keypoint links."""
+    from vision.stitch import LINK_POINTS
+    for name, tracked in (("tracked_cross", True), ("default", False)):
+        new = [o for o in drives(name)[0] if o["new_kf"] and o["k"] >= 30]
+        cross = [(o, n) for o in new for j, n in o["links"] if o["before"] < j < o["index"]]
+        assert len(cross) >= len(new), name                    # about two a keyframe
+        if tracked:
+            assert sum(n > LINK_POINTS for _, n in cross) >= 0.8 * len(cross)
+            assert all(len(o["tracked"]) >= 1 + sum(n > LINK_POINTS for oo, n in cross if oo is o) for o in new)
+        else:
+            assert all(n <= LINK_POINTS for _, n in cross)
 
 
 def test_the_gate_switches_the_fine_link_off_at_few_frames_per_keyframe(drives):

@@ -329,10 +329,12 @@ class Stitcher:
                 new.fine = fine if fine is not None else self._fine(gray, gate)
                 new.gray = self._keep_gray(gray, gate)
                 if self.cfg.cross_links:
-                    self._cross_link(new, win, kf)
+                    self._cross_link(new, win, kf, gray)
                 self._ref = new
                 self._between.clear()
             elif rung == "keyframe" and r is kf and self.cfg.cross_links:
+                if self.cfg.cross_links_tracked and self.cfg.keyframe_link_track_px:
+                    new.gray = gray
                 self._between.append(new)
             self._good = new
         else:
@@ -344,7 +346,7 @@ class Stitcher:
         return Placement(index, t_ns, paint, inliers=inliers, fallback=fallback, reason=reason, rung=rung,
                          pose=H, pitch_rad=pitch, height_m=height)
 
-    def _cross_link(self, new: _Ref, win: WindowFrame, old_kf: _Ref) -> None:
+    def _cross_link(self, new: _Ref, win: WindowFrame, old_kf: _Ref, gray: np.ndarray | None = None) -> None:
         """Link a new keyframe also to the frames between it and the old keyframe.
 
         The keyframe-to-keyframe link shares only a quarter of the footprint, so its rotation is the
@@ -361,6 +363,12 @@ class Stitcher:
             reg = self.registrar.register(new.features, f.features, np.linalg.inv(f.H) @ new.H, self.centre_px)
             if not reg.ok:
                 continue
+            if gray is not None and f.gray is not None and self.cfg.cross_links_tracked:
+                # stitch.cross_links_tracked: the corners tracked, as the keyframe link is
+                s2, d2 = track(gray, f.gray, reg.rigid, self.cfg.keyframe_link_track_px)
+                if len(s2) >= self.cfg.min_inliers:
+                    win.links.append(self.chain.link(f.index, s2, d2, TRACK_LINK_POINTS, 1.0))
+                    continue
             win.links.append(self.chain.link(f.index, reg.src, reg.dst, LINK_POINTS, 1.0))
 
     def _frames_per_keyframe(self, step_m: float) -> float:
