@@ -191,7 +191,7 @@ class Drives:
                   "mount_min_frames_per_keyframe": 8.0,                 # nothing tracked below them
                   "keyframe_link_track_ungated": False},
         "untracked_cross": {"keyframe_link_track_px": 0, "cross_links": 2},
-        "tracked_cross": {"cross_links_tracked": True},                 # cross links tracked too
+        "keypoint_cross": {"cross_links_tracked": False},               # cross links as before session 17
         "track_ungated": {"chain_min_frames_per_keyframe": 8.0},        # the fine link gated off, the link
                                                                         # still tracked (the default)
         "mount_only": {"chain_min_frames_per_keyframe": 8.0,            # the fine link gated off, the mount
@@ -316,9 +316,10 @@ def test_a_new_keyframe_is_also_linked_to_the_frames_between(drives):
 def test_cross_links_can_be_tracked_like_the_keyframe_link(drives):
     """stitch.cross_links_tracked: a new keyframe's links to the frames between carry tracked corner
     pairs (more than a keypoint link keeps, LINK_POINTS), one tracking call per cross link beside the
-    keyframe link's; by default they stay keypoint links."""
+    keyframe link's (the default since session 17); off, they are keypoint links."""
     from vision.stitch import LINK_POINTS
-    for name, tracked in (("tracked_cross", True), ("default", False)):
+    assert RoverConfig().vision.stitch.cross_links_tracked
+    for name, tracked in (("default", True), ("keypoint_cross", False)):
         new = [o for o in drives(name)[0] if o["new_kf"] and o["k"] >= 30]
         cross = [(o, n) for o in new for j, n in o["links"] if o["before"] < j < o["index"]]
         assert len(cross) >= len(new), name                    # about two a keyframe
@@ -366,7 +367,8 @@ def test_keyframe_links_are_tracked_and_keep_the_track(drives, vibrating):
             fine += 1
             assert o["ref_gray"] == o["bev_shape"]
         if o["tracked"]:                              # this frame's link was tracked: the adjustment has its pairs
-            assert o["links"][0][1] == min(o["tracked"][-1], stitch_mod.TRACK_LINK_POINTS)
+            # (the keyframe link's call comes first; its cross links' follow)
+            assert o["links"][0][1] == min(o["tracked"][0], stitch_mod.TRACK_LINK_POINTS)
     calls = [n for o in obs for n in o["tracked"]]
     assert fine >= 5 and len(calls) >= fine - 1
     assert min(calls) >= 300                          # textured road: many more pairs than keypoint inliers

@@ -75,10 +75,11 @@ def test_a_dense_keyframe_link_can_be_tracked(smooth_bundle, tmp_path, min_pairs
             if new_kf and pl.rung == "dense":
                 dense_kf += 1
                 link = st.chain.frames[-1].links[0]
-                if len(calls) > n_calls and calls[-1] >= max(st.cfg.min_inliers, min_pairs):
+                # the keyframe link's tracking call is this frame's first (its cross links' follow)
+                if len(calls) > n_calls and calls[n_calls] >= max(st.cfg.min_inliers, min_pairs):
                     tracked_links += 1
                     # the link carries the tracked pairs, not the dense matcher's grid
-                    assert len(link[1]) == min(calls[-1], TRACK_LINK_POINTS)
+                    assert len(link[1]) == min(calls[n_calls], TRACK_LINK_POINTS)
                 elif len(calls) > n_calls:
                     assert len(link[1]) <= 40            # under the floor: the dense link stays
             n_calls = len(calls)

@@ -329,12 +329,12 @@ class Stitcher:
                 new.fine = fine if fine is not None else self._fine(gray, gate)
                 new.gray = self._keep_gray(gray, gate)
                 if self.cfg.cross_links:
-                    self._cross_link(new, win, kf, gray)
+                    self._cross_link(new, win, kf, new.gray if self.cfg.cross_links_tracked else None)
                 self._ref = new
                 self._between.clear()
             elif rung == "keyframe" and r is kf and self.cfg.cross_links:
-                if self.cfg.cross_links_tracked and self.cfg.keyframe_link_track_px:
-                    new.gray = gray
+                if self.cfg.cross_links_tracked:       # tracked where the keyframe link is
+                    new.gray = self._keep_gray(gray, gate)
                 self._between.append(new)
             self._good = new
         else:
@@ -352,7 +352,10 @@ class Stitcher:
         The keyframe-to-keyframe link shares only a quarter of the footprint, so its rotation is the
         chain's weakest; a frame half way shares ~60 % with each keyframe, and its two links are a
         second, independent measure of the rotation between them (the adjustment weighs all three).
-        The frames that overlap both keyframes most are used, ``cross_links`` of them."""
+        The frames that overlap both keyframes most are used, ``cross_links`` of them. With ``gray``
+        (stitch.cross_links_tracked, where the keyframe link is tracked) the links' corners are tracked
+        as the keyframe link's are: keypoint links were too coarse to be a second measure (Stitching,
+        session 17)."""
         # only frames the adjustment window still holds: a link out of it would cut the window short
         inside = self.chain.inside()
         scored = sorted((f for f in self._between if f.index in inside),
