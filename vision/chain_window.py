@@ -1,4 +1,5 @@
-"""The chain's adjustment window: the last ``ba_window`` frames, their links, and the windowed
+"""The chain's adjustment window: the last ``ba_window`` frames (or, with ``ba_window_keyframes``,
+back to that many keyframes), their links, and the windowed
 bundle adjustment over them (step 6 of vision.stitch; the solver is vision.bundle_adjust).
 
 Each frame holds the links it was registered by (to an older frame), with their keypoint pairs
@@ -21,6 +22,7 @@ from vision.mount import MountModel, MountPrior
 
 MOUNT_HOLD = 100.0              # prior weight, times the vibration prior's, of a mount that is not solved
 MAX_MOVE_PX = 10.0              # an adjustment that moves a frame further is refused
+MAX_WINDOW_FRAMES = 60          # stitch.ba_window_keyframes reaches back this far at most (its cost)
 
 
 @dataclass
@@ -33,16 +35,27 @@ class WindowFrame:
     height_m: float = 0.0
     gyro_rad: float | None = None                # the gyro's heading (unwrapped, in strip rotation sense)
     mount_free: bool = False                     # its mount is solved (else held at the calibration)
+    keyframe: bool = False                       # later frames register to it
 
 
 class ChainWindow:
     def __init__(self, cfg: StitchConfig, mount: MountModel, mount_prior: MountPrior, gyro: GyroFusion | None,
                  pivot_px: tuple[float, float]):
         self.cfg, self.mount, self.mount_prior, self.gyro, self.pivot_px = cfg, mount, mount_prior, gyro, pivot_px
-        self.frames: deque[WindowFrame] = deque(maxlen=cfg.ba_window)
+        self.frames: deque[WindowFrame] = deque(maxlen=max(cfg.ba_window, MAX_WINDOW_FRAMES))
 
     def append(self, frame: WindowFrame) -> None:
         self.frames.append(frame)
+        # the last ba_window frames, or back to the ba_window_keyframes-th last keyframe where that is more
+        keep = self.cfg.ba_window_keyframes
+        while len(self.frames) > self.cfg.ba_window and (
+                keep == 0 or sum(w.keyframe for w in list(self.frames)[1:]) >= keep):
+            self.frames.popleft()
+
+    def mark_keyframe(self) -> None:
+        """The newest frame became the keyframe."""
+        if self.frames:
+            self.frames[-1].keyframe = True
 
     def inside(self) -> set[int]:
         """Indices a new link may reach without cutting the next adjustment short (all but the oldest)."""

@@ -224,7 +224,8 @@ class Stitcher:
             H = self.H0.copy()
             self._ref = self._last = self._good = _Ref(index, t_ns, odo_m, heading_rad, H, feats, fine=self._fine(gray, True),
                                                        gray=self._keep_gray(gray, True))
-            self.chain.append(WindowFrame(index, t_ns * 1e-9, H, gyro_rad=gyro_rad, mount_free=self.cfg.mount_solve))
+            self.chain.append(WindowFrame(index, t_ns * 1e-9, H, gyro_rad=gyro_rad, mount_free=self.cfg.mount_solve,
+                                          keyframe=True))
             return Placement(index, t_ns, H, inliers=len(feats.xy), rung="first")
         cands, near = ladder.candidates(ref, self._good, self._last, odo_m, lambda r: self._overlap(r, odo_m))
         climb = ladder.climb(self.registrar, feats, cands, near, lambda r: self._predicted(r, odo_m, heading_rad),
@@ -331,6 +332,7 @@ class Stitcher:
                 if self.cfg.cross_links:
                     self._cross_link(new, win, kf, new.gray if self.cfg.cross_links_tracked else None)
                 self._ref = new
+                self.chain.mark_keyframe()
                 self._between.clear()
             elif rung == "keyframe" and r is kf and self.cfg.cross_links:
                 if self.cfg.cross_links_tracked:       # tracked where the keyframe link is
@@ -342,6 +344,7 @@ class Stitcher:
             if (1.0 - (abs(odo_m - good.odo_m) * self._odo_k + step) / self._footprint_m) < MIN_REGISTER_OVERLAP:
                 new.fine, new.gray = self._fine(gray, gate), self._keep_gray(gray, gate)
                 self._ref = new
+                self.chain.mark_keyframe()
         self._last = new
         return Placement(index, t_ns, paint, inliers=inliers, fallback=fallback, reason=reason, rung=rung,
                          pose=H, pitch_rad=pitch, height_m=height)
