@@ -82,7 +82,7 @@ vision:
     pyramid_levels: 0  # Laplacian-pyramid blending of the overlap; 0 = alpha only (range [0, 6])
     ba_every: 5  # windowed bundle adjustment every N frames; 0 = off (range [0, 1000])
     ba_window: 10  # frames in the bundle-adjustment window (range [3, 100])
-    ba_window_keyframes: 0  # the adjustment window also reaches back to hold this many keyframes (up to 60 frames): at 0.2 m/s a keyframe is 15-17 frames back, and a window of ba_window frames then never holds a keyframe link (a window starts after any frame whose link leaves it); 0 = ba_window frames only (range [0, 10])
+    ba_window_keyframes: 0  # the adjustment window also reaches back to hold this many keyframes (up to 60 frames): at 0.2 m/s a keyframe is 15-17 frames back, and a window of ba_window frames then never holds a keyframe link (a window starts after any frame whose link leaves it). Rule BW on two fresh roads: jumps within 5 mm on 16 -> 20 of 24 rows, but rows within 2 cm 20 -> 19, so off (bench/RESULTS.md, Stitching, session 17); 0 = ba_window frames only (range [0, 10])
     ba_smoothness: 0.05  # weight of the smoothness term on consecutive motions (range [0.0, 100.0])
     odometry_scale_sigma: 0.015  # relative scale uncertainty of odometry (range [0.0001, 1.0])
     bev_scale_sigma: 0.003  # relative scale uncertainty of the calibrated bird's-eye view (range [0.0001, 1.0])

@@ -154,7 +154,7 @@ class StitchConfig:
     pyramid_levels: int = opt(0, min=0, max=6, help="Laplacian-pyramid blending of the overlap; 0 = alpha only")
     ba_every: int = opt(5, min=0, max=1000, help="windowed bundle adjustment every N frames; 0 = off")
     ba_window: int = opt(10, min=3, max=100, help="frames in the bundle-adjustment window")
-    ba_window_keyframes: int = opt(0, min=0, max=10, help="the adjustment window also reaches back to hold this many keyframes (up to 60 frames): at 0.2 m/s a keyframe is 15-17 frames back, and a window of ba_window frames then never holds a keyframe link (a window starts after any frame whose link leaves it); 0 = ba_window frames only")
+    ba_window_keyframes: int = opt(0, min=0, max=10, help="the adjustment window also reaches back to hold this many keyframes (up to 60 frames): at 0.2 m/s a keyframe is 15-17 frames back, and a window of ba_window frames then never holds a keyframe link (a window starts after any frame whose link leaves it). Rule BW on two fresh roads: jumps within 5 mm on 16 -> 20 of 24 rows, but rows within 2 cm 20 -> 19, so off (bench/RESULTS.md, Stitching, session 17); 0 = ba_window frames only")
     ba_smoothness: float = opt(0.05, min=0.0, max=100.0, help="weight of the smoothness term on consecutive motions")
     odometry_scale_sigma: float = opt(0.015, min=0.0001, max=1.0, help="relative scale uncertainty of odometry")
     bev_scale_sigma: float = opt(0.003, min=0.0001, max=1.0, help="relative scale uncertainty of the calibrated bird's-eye view")
