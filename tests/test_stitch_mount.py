@@ -271,10 +271,9 @@ def test_below_the_fine_links_gate_the_keyframe_link_can_still_be_tracked(drives
     assert not any(o["tracked"] for o in gated) and all(o["ref_gray"] is None for o in gated)
 
 
-def test_a_dense_link_keeps_the_keystone_for_the_mount_fit(model):
-    """The dense matcher's rigid motion cannot hold a pitch difference between the frames, which
-    then lands the new frame millimetres off along the track; its keystone pairs (a homography
-    ECC) let the mount fit take the pitch out."""
+def _pitched_views(model):
+    """Two BEV views of a random texture, the new one moved by ``pose`` and pitched 0.3 deg against the
+    old: (old, new, pose, pitch, nadir px, centre px)."""
     rect = model.rect
     rng = np.random.default_rng(1)
     tex = cv2.GaussianBlur(rng.normal(128, 40, (rect.height, rect.width + 400)).astype(np.float32), (0, 0), 3)
@@ -284,8 +283,14 @@ def test_a_dense_link_keeps_the_keystone_for_the_mount_fit(model):
     pose = pose_to_matrix(np.array([2e-4, 120.0, 1.0]))
     new = cv2.warpPerspective(tex, pose @ model.correction(pitch, 0.0), (rect.width, rect.height),
                               flags=cv2.WARP_INVERSE_MAP | cv2.INTER_LINEAR)
-    o = rect.origin_bev[None, :2]
-    centre = (float(rect.width / 2), float(rect.height / 2))
+    return old, new, pose, pitch, rect.origin_bev[None, :2], (float(rect.width / 2), float(rect.height / 2))
+
+
+def test_a_dense_link_keeps_the_keystone_for_the_mount_fit(model):
+    """The dense matcher's rigid motion cannot hold a pitch difference between the frames, which
+    then lands the new frame millimetres off along the track; its keystone pairs (a homography
+    ECC) let the mount fit take the pitch out."""
+    old, new, pose, pitch, o, centre = _pitched_views(model)
     fits = {}
     for keystone in (False, True):
         p = DenseParams(keystone=keystone)
@@ -386,19 +391,9 @@ def test_a_dense_link_with_a_known_mount_lands_the_frame_where_it_is(model):
     pitch (from its keypoints), the dense match's rigid motion loses the pitch shift along the track,
     keeps its rotation, and its pairs carry that pitch for the adjustment (fit_link reads it back)."""
     from vision.mount import mounted_rigid_link
-    rect = model.rect
-    rng = np.random.default_rng(1)
-    tex = cv2.GaussianBlur(rng.normal(128, 40, (rect.height, rect.width + 400)).astype(np.float32), (0, 0), 3)
-    tex = np.clip((tex - 128) * 3 + 128, 0, 255).astype(np.uint8)
-    old = tex[:, :rect.width].copy()
-    pitch = math.radians(0.3)
-    pose = pose_to_matrix(np.array([2e-4, 120.0, 1.0]))
-    new = cv2.warpPerspective(tex, pose @ model.correction(pitch, 0.0), (rect.width, rect.height),
-                              flags=cv2.WARP_INVERSE_MAP | cv2.INTER_LINEAR)
-    o = rect.origin_bev[None, :2]
+    old, new, pose, pitch, o, centre = _pitched_views(model)
     p = DenseParams()
-    d = register_dense(reduce(new, p.scale), reduce(old, p.scale),
-                       pose, (float(rect.width / 2), float(rect.height / 2)), p)
+    d = register_dense(reduce(new, p.scale), reduce(old, p.scale), pose, centre, p)
     assert d.ok, d.reason
     off = float(np.linalg.norm(apply_h(d.rigid, o) - apply_h(pose, o)))
     rigid, src = mounted_rigid_link(model, d.src, d.dst, d.rigid, pitch, 0.0, 0.0, 0.0)
