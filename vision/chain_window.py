@@ -48,9 +48,10 @@ class ChainWindow:
         self.frames.append(frame)
         # the last ba_window frames, or back to the ba_window_keyframes-th last keyframe where that is more
         keep = self.cfg.ba_window_keyframes
-        while len(self.frames) > self.cfg.ba_window and (
-                keep == 0 or sum(w.keyframe for w in list(self.frames)[1:]) >= keep):
+        later = sum(w.keyframe for w in self.frames) - self.frames[0].keyframe if keep else 0
+        while len(self.frames) > self.cfg.ba_window and (keep == 0 or later >= keep):
             self.frames.popleft()
+            later -= self.frames[0].keyframe        # the new oldest frame no longer counts as a later one
 
     def mark_keyframe(self) -> None:
         """The newest frame became the keyframe."""

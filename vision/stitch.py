@@ -330,7 +330,7 @@ class Stitcher:
                 new.fine = fine if fine is not None else self._fine(gray, gate)
                 new.gray = self._keep_gray(gray, gate)
                 if self.cfg.cross_links:
-                    self._cross_link(new, win, kf, new.gray if self.cfg.cross_links_tracked else None)
+                    self._cross_link(new, win, kf)
                 self._ref = new
                 self.chain.mark_keyframe()
                 self._between.clear()
@@ -349,16 +349,16 @@ class Stitcher:
         return Placement(index, t_ns, paint, inliers=inliers, fallback=fallback, reason=reason, rung=rung,
                          pose=H, pitch_rad=pitch, height_m=height)
 
-    def _cross_link(self, new: _Ref, win: WindowFrame, old_kf: _Ref, gray: np.ndarray | None = None) -> None:
+    def _cross_link(self, new: _Ref, win: WindowFrame, old_kf: _Ref) -> None:
         """Link a new keyframe also to the frames between it and the old keyframe.
 
         The keyframe-to-keyframe link shares only a quarter of the footprint, so its rotation is the
         chain's weakest; a frame half way shares ~60 % with each keyframe, and its two links are a
         second, independent measure of the rotation between them (the adjustment weighs all three).
-        The frames that overlap both keyframes most are used, ``cross_links`` of them. With ``gray``
-        (stitch.cross_links_tracked, where the keyframe link is tracked) the links' corners are tracked
-        as the keyframe link's are: keypoint links were too coarse to be a second measure (Stitching,
-        session 17)."""
+        The frames that overlap both keyframes most are used, ``cross_links`` of them. With
+        stitch.cross_links_tracked, where both frames kept their BEV (where the keyframe link is
+        tracked), the links' corners are tracked as the keyframe link's are: keypoint links were too
+        coarse to be a second measure (Stitching, session 17)."""
         # only frames the adjustment window still holds: a link out of it would cut the window short
         inside = self.chain.inside()
         scored = sorted((f for f in self._between if f.index in inside),
@@ -369,9 +369,8 @@ class Stitcher:
             reg = self.registrar.register(new.features, f.features, np.linalg.inv(f.H) @ new.H, self.centre_px)
             if not reg.ok:
                 continue
-            if gray is not None and f.gray is not None and self.cfg.cross_links_tracked:
-                # stitch.cross_links_tracked: the corners tracked, as the keyframe link is
-                s2, d2 = track(gray, f.gray, reg.rigid, self.cfg.keyframe_link_track_px)
+            if self.cfg.cross_links_tracked and new.gray is not None and f.gray is not None:
+                s2, d2 = track(new.gray, f.gray, reg.rigid, self.cfg.keyframe_link_track_px)
                 if len(s2) >= self.cfg.min_inliers:
                     win.links.append(self.chain.link(f.index, s2, d2, TRACK_LINK_POINTS, 1.0))
                     continue
